@@ -1,0 +1,43 @@
+# facemorph: the two commands of the README.
+#   make demo   set everything up, then run the main job on an embedded default
+#   make test   set everything up, then run the whole test suite
+# Both are idempotent: each step checks what is there and only does what is missing.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.facemorph-installed
+DEMO_DIR ?= facemorph-demo
+
+.PHONY: demo test setup system-packages models lint clean-venv
+
+demo: setup
+	$(BIN)/facemorph demo -o $(DEMO_DIR)
+
+test: setup
+	$(BIN)/python -m pytest
+
+setup: system-packages $(STAMP) models
+
+system-packages:
+	@bash scripts/install_system_packages.sh
+
+$(BIN)/python:
+	$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "facemorph needs Python >= 3.11, found " + sys.version)'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+# Re-installs only when the package metadata changes.
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+# Builds the ONNX models into the cache (outside git) once; later runs only verify the hashes.
+models: $(STAMP)
+	$(BIN)/facemorph models
+
+lint: setup
+	$(BIN)/ruff check .
+
+clean-venv:
+	rm -rf $(VENV)

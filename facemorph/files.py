@@ -1,0 +1,63 @@
+"""Atomic file writes and safe npz loading."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
+    """Write ``path`` through a temporary file in the same folder, then rename it into place.
+
+    A failure (full disk, read-only folder, an exception in the block) leaves any old file intact.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        raise OSError(f"cannot write {path}: {exc.strerror}") from None
+    try:
+        with os.fdopen(fd, mode) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed: bool = True) -> Path:
+    """Save ``arrays`` to ``path`` atomically. Strings are stored as unicode arrays (no pickle)."""
+    path = Path(path)
+    with atomic_write(path) as fh:
+        (np.savez_compressed if compressed else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+    return path
+
+
+def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Load every array of an npz file with ``allow_pickle=False``.
+
+    Raises ``ValueError`` naming the file when it is missing, truncated, not an npz, or holds objects.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except ValueError as exc:
+        raise ValueError(f"{path}: holds Python objects, refused (loading them could run code): {exc}") from None
+    except (OSError, EOFError, KeyError) as exc:
+        raise ValueError(f"{path}: not a readable npz file ({exc})") from None
+    except Exception as exc:  # zipfile.BadZipFile and friends: corrupt archives
+        raise ValueError(f"{path}: corrupt npz file ({type(exc).__name__}: {exc})") from None
