@@ -1,0 +1,67 @@
+"""Weighted similarity and rigid alignment (Umeyama / Kabsch), vectorised over frames."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .tolerances import LENGTH_EPS_CM
+
+
+def weighted_similarity(src: NDArray[np.floating], dst: NDArray[np.floating], weights: NDArray[np.floating],
+                        scale: bool = True) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Best ``dst ~ s * R @ src + t`` in the weighted least-squares sense.
+
+    Parameters
+    ----------
+    src, dst
+        ``(n, 3)`` or stacked ``(T, n, 3)`` point sets, same units.
+    weights
+        ``(n,)`` or ``(T, n)`` non-negative weights; at least three non-collinear points need weight.
+    scale
+        Solve the scale (similarity) or fix it to 1 (rigid).
+
+    Returns
+    -------
+    s : () or (T,) scale, R : (3, 3) or (T, 3, 3) proper rotation (det +1), t : (3,) or (T, 3).
+    """
+    single = np.ndim(dst) == 2
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    w = np.asarray(weights, np.float64)
+    if single:
+        src, dst, w = src[None], dst[None], w[None]
+    if src.ndim == 2:
+        src = np.broadcast_to(src, dst.shape)
+    if w.ndim == 1:
+        w = np.broadcast_to(w, dst.shape[:2])
+    wsum = w.sum(axis=1, keepdims=True)
+    wn = (w / np.maximum(wsum, LENGTH_EPS_CM))[..., None]
+    mu_s = (wn * src).sum(axis=1)
+    mu_d = (wn * dst).sum(axis=1)
+    a = src - mu_s[:, None]
+    b = dst - mu_d[:, None]
+    cov = np.einsum("tni,tnj->tij", wn * b, a)
+    u, sig, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    corr = np.ones((len(d), 3))
+    corr[:, 2] = d
+    rot = u @ (corr[:, :, None] * vt)
+    if scale:
+        var = (wn[..., 0] * (a**2).sum(axis=2)).sum(axis=1)
+        s = (sig * corr).sum(axis=1) / np.maximum(var, LENGTH_EPS_CM**2)
+    else:
+        s = np.ones(len(d))
+    t = mu_d - s[:, None] * np.einsum("tij,tj->ti", rot, mu_s)
+    if single:
+        return s[0], rot[0], t[0]
+    return s, rot, t
+
+
+def apply_similarity(points: NDArray[np.floating], s, rot, t) -> NDArray[np.float64]:
+    """``s * R @ p + t`` for (n, 3) or (T, n, 3) points (matching the shapes returned above)."""
+    points = np.asarray(points, np.float64)
+    if np.ndim(rot) == 2:
+        return s * points @ rot.T + t
+    return np.asarray(s)[:, None, None] * np.einsum("tij,tnj->tni", rot, points) + t[:, None, :]
