@@ -96,7 +96,7 @@ class FaceGeometry:
         if focal_px is None:
             focal_px = focal_from_fov(self.height, check_range("vertical_fov_deg", vertical_fov_deg, 1.0, 179.0))
         self.focal = check_range("focal_px", focal_px, 1e-6)
-        face = load_canonical_face()
+        face = load_canonical_face() if reference is None or rigid_weights is None else None
         self.reference = (face.vertices.copy() if reference is None
                           else check_vertices("reference", reference, NUM_VERTICES))
         w = face.rigid_weights if rigid_weights is None else np.asarray(rigid_weights, np.float64)

@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from facemorph.geometry import FaceGeometry  # noqa: E402
 from facemorph.landmarks import FaceTracker, track_landmarks  # noqa: E402
 from facemorph.procrustes import apply_similarity, weighted_similarity  # noqa: E402
 from facemorph.sources import open_source, sample_image  # noqa: E402
@@ -50,6 +51,11 @@ FRAMES_PER_CLIP = 40
 #: Radius of the head's vertical axis behind the face centroid (cm) for the cylindrical unwrap that
 #: the triangulation is built in: a head is ~15 cm wide, so ~8 cm flattens the cheeks evenly.
 UNWRAP_RADIUS_CM = 8.0
+#: Rounds of re-lifting the samples with the perspective camera model (63 degree vertical FOV).
+PERSPECTIVE_ROUNDS = 2
+#: Vertical field of view assumed for the photos and clips (degrees): their cameras are unknown; 40
+#: degrees is a typical webcam or phone at arm's length (MediaPipe's 63 is a wide selfie camera).
+SAMPLE_FOV_DEG = 40.0
 #: How far the triangulation layout parts the lips (cm); the closed neutral mouth is otherwise degenerate.
 MOUTH_OPEN_CM = 0.25
 #: Clearance (cm) in the layout between the inner-lip line and a lip vertex pushed out of the hole.
@@ -120,14 +126,15 @@ def mouth_eye_openness(lm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mouth, eye
 
 
-def collect_faces(shared: Path | None, tracker: FaceTracker) -> tuple[list[np.ndarray], list[str], list[np.ndarray]]:
-    """Near-neutral face samples (lifted), their provenance, and all clip frames (for rigid weights)."""
+def collect_faces(shared: Path | None, tracker: FaceTracker) -> tuple[list[tuple], list[str], list[np.ndarray]]:
+    """Near-neutral samples (image landmarks, width, height), their provenance, and all clip frames."""
     samples, provenance, clips = [], [], []
     for name in ("astronaut", "grace_hopper"):
         tracker.reset()
-        r = tracker(sample_image(name))
+        image = sample_image(name)
+        r = tracker(image)
         if r.found:
-            samples.append(lifted(r.landmarks))
+            samples.append((r.landmarks.astype(np.float64), image.shape[1], image.shape[0]))
             provenance.append(f"sample:{name}")
     videos = sorted((shared / "videos").glob("*.mp4")) if shared else []
     for video in videos:
@@ -136,13 +143,13 @@ def collect_faces(shared: Path | None, tracker: FaceTracker) -> tuple[list[np.nd
         lm = track.landmarks[track.found]
         if len(lm) < 10:
             continue
-        clips.append(lifted(lm))
+        clips.append((lm, track.width, track.height))
         mouth, eye = mouth_eye_openness(lm)
         # neutral: mouth closed, eyes open at their typical level; frontal: eye corners level in depth.
         yaw = np.abs(lm[:, 33, 2] - lm[:, 263, 2]) / np.linalg.norm(lm[:, 33, :2] - lm[:, 263, :2], axis=1)
         score = mouth / np.median(mouth + 1e-6) + np.abs(eye - np.median(eye)) / np.median(eye) + 4 * yaw
         keep = np.argsort(score)[:FRAMES_PER_CLIP]
-        samples.extend(lifted(lm[keep]))
+        samples.extend((lm[k].astype(np.float64), track.width, track.height) for k in keep)
         provenance.append(f"{video.name}: {len(keep)} most neutral of {len(lm)} frames")
     return samples, provenance, clips
 
@@ -405,12 +412,20 @@ def main(argv=None) -> int:
     tracker = FaceTracker()
     samples, provenance, clips = collect_faces(shared, tracker)
     log.info("neutral samples: %d (%s)", len(samples), "; ".join(provenance))
-    mean = generalized_procrustes(np.stack(samples))
-    perm, sym = symmetry_map(mean)
     eyes = ([*c["right_eye_upper"], *c["right_eye_lower"]], [*c["left_eye_upper"], *c["left_eye_lower"]])
-    v = face_frame(sym, c["face_oval"], eyes)
-    # exact mirror symmetry after the frame change: average with the mirrored partner
-    v = (v + v[perm] * np.array([-1.0, 1.0, 1.0])) / 2
+    # First pass: weak perspective (image x, y and the network's z). Then re-lift every sample with
+    # the perspective camera model of facemorph.geometry against the current mean and average again:
+    # under perspective the face outline, ~8 cm behind the eyes, looks ~15% narrower at 50 cm.
+    shapes = np.stack([lifted(lm) for lm, _, _ in samples])
+    for rnd in range(1 + PERSPECTIVE_ROUNDS):
+        mean = generalized_procrustes(shapes)
+        perm, sym = symmetry_map(mean)
+        v = face_frame(sym, c["face_oval"], eyes)
+        # exact mirror symmetry after the frame change: average with the mirrored partner
+        v = (v + v[perm] * np.array([-1.0, 1.0, 1.0])) / 2
+        if rnd < PERSPECTIVE_ROUNDS:
+            shapes = np.stack([FaceGeometry(w, h, SAMPLE_FOV_DEG, reference=v, rigid_weights=np.ones(len(v)))
+                               .solve_sequence(lm).metric[0] for lm, w, h in samples])
 
     holes = [c["lips_upper_inner"] + c["lips_lower_inner"][::-1][1:-1],
              c["left_eye_upper"] + c["left_eye_lower"][::-1][1:-1],
@@ -422,7 +437,8 @@ def main(argv=None) -> int:
     faces, _ = triangulate(v, c["face_oval"], holes, lips)
     rule = np.zeros(len(v), bool)
     rule[regions["forehead"][0] + regions["nose_bridge"][0] + regions["temples"][0]] = True
-    clips_face = [apply_similarity(f, *weighted_similarity(f, np.broadcast_to(v, f.shape), rule)) for f in clips]
+    clips_face = [FaceGeometry(w, h, reference=v, rigid_weights=rule.astype(np.float64)).solve_sequence(lm).metric
+                  for lm, w, h in clips]
     weights, weights_rule = rigid_weights(v, clips_face, rule)
 
     out = args.out

@@ -44,7 +44,7 @@ def ssd_anchors(input_size: int = DETECTOR_SIZE, strides: tuple[int, ...] = (8, 
     return np.concatenate(anchors).astype(np.float32)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Detection:
     """One face: box centre and size, six keypoints, all in image pixels, and its score in [0, 1]."""
 

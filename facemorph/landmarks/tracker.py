@@ -132,15 +132,18 @@ class FaceTracker:
         h, w = image.shape[:2]
         maps = _rotation_maps(w, h) if self.orientation == "auto" else _rotation_maps(w, h)[:1]
         codes = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+        best: list[Detection] = []
         for degrees, m in maps:
             found = self.detector(image if degrees == 0 else cv2.rotate(image, codes[degrees]))
-            if found:
-                if degrees == 0:
-                    return found
-                return [Detection(m[:, :2] @ d.center + m[:, 2],
-                                  d.size[::-1].copy() if degrees in (90, 270) else d.size,
-                                  d.keypoints @ m[:, :2].T + m[:, 2], d.score) for d in found]
-        return []
+            if found and degrees:
+                found = [Detection(m[:, :2] @ d.center + m[:, 2],
+                                   d.size[::-1].copy() if degrees in (90, 270) else d.size,
+                                   d.keypoints @ m[:, :2].T + m[:, 2], d.score) for d in found]
+            # BlazeFace also fires, weaker and with wrong keypoints, on turned faces: keep the
+            # orientation whose best face scores highest.
+            if found and (not best or found[0].score > best[0].score):
+                best = found
+        return best
 
     def _pick(self, detections: list[Detection], slot: int, taken: list[NDArray[np.float64]]) -> Detection | None:
         free = [d for d in detections if all(np.linalg.norm(d.center - c) > 0.5 * d.size.max() for c in taken)]
@@ -179,7 +182,7 @@ class FaceTracker:
                 det = self._pick(detections, slot, taken)
                 if det is None:
                     continue
-                detections.remove(det)
+                detections = [d for d in detections if d is not det]
                 roi = det.roi()
                 lm, presence = self.landmarks_in(image, roi)
                 if presence < self.min_presence:
