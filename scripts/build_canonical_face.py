@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -217,7 +216,7 @@ def open_mouth_layout(uv: np.ndarray, upper_inner: list[int], lower_inner: list[
     only the triangulation's layout changes, never the geometry.
     """
     corners = {upper_inner[0], upper_inner[-1]}
-    mid_y = np.interp(uv[:, 0], *zip(*sorted((uv[i, 0], uv[i, 1]) for i in upper_inner + lower_inner)))
+    mid_y = np.interp(uv[:, 0], *zip(*sorted((uv[i, 0], uv[i, 1]) for i in upper_inner + lower_inner), strict=False))
     centre = uv[list(corners)].mean(axis=0)
     half_w = np.abs(uv[list(corners), 0] - centre[0]).max()
     side = np.sign(uv[:, 1] - mid_y)
@@ -313,8 +312,10 @@ def regions_from_layout(v: np.ndarray, c: dict[str, list[int]]) -> dict[str, tup
     lips_inner = c["lips_upper_inner"] + c["lips_lower_inner"][::-1]
     r: dict[str, tuple[list[int], str]] = {}
     r["face_oval"] = (oval, "MediaPipe FACEMESH_FACE_OVAL, ordered as a loop")
-    r["lips_outer"] = (lips_outer, "FACEMESH_LIPS outer chains: corner 61 along the upper lip to 291, back along the lower")
-    r["lips_inner"] = (lips_inner, "FACEMESH_LIPS inner chains: corner 78 along the upper lip to 308, back along the lower")
+    r["lips_outer"] = (lips_outer, "FACEMESH_LIPS outer chains: corner 61 along the upper lip to 291, "
+                                   "back along the lower")
+    r["lips_inner"] = (lips_inner, "FACEMESH_LIPS inner chains: corner 78 along the upper lip to 308, "
+                                   "back along the lower")
     upper_poly = np.array(c["lips_upper_outer"] + c["lips_upper_inner"][::-1])
     lower_poly = np.array(c["lips_lower_outer"] + c["lips_lower_inner"][::-1])
     for name, poly, rule in (("upper_lip", upper_poly, "between the upper outer and upper inner lip chains"),
@@ -385,10 +386,13 @@ def main(argv=None) -> int:
         "nose": sorted({i for e in conn["FACEMESH_NOSE"] for i in e}),
     }
     lips = conn["FACEMESH_LIPS"]
-    up_out = {(61, 185), (185, 40), (40, 39), (39, 37), (37, 0), (0, 267), (267, 269), (269, 270), (270, 409), (409, 291)}
-    up_in = {(78, 191), (191, 80), (80, 81), (81, 82), (82, 13), (13, 312), (312, 311), (311, 310), (310, 415), (415, 308)}
+    up_out = {(61, 185), (185, 40), (40, 39), (39, 37), (37, 0), (0, 267), (267, 269), (269, 270),
+              (270, 409), (409, 291)}
+    up_in = {(78, 191), (191, 80), (80, 81), (81, 82), (82, 13), (13, 312), (312, 311), (311, 310),
+             (310, 415), (415, 308)}
     lips_set = set(lips)
-    assert up_out <= lips_set and up_in <= lips_set  # the documented upper chains are part of FACEMESH_LIPS
+    if not (up_out <= lips_set and up_in <= lips_set):
+        raise RuntimeError("the upper lip chains are not part of FACEMESH_LIPS: the wheel's topology changed")
     outer = [e for e in lips if set(e) & set(chain(list(up_out), 61)) and e not in up_in]
     c["lips_upper_outer"] = chain(list(up_out), 61)
     c["lips_upper_inner"] = chain(list(up_in), 78)

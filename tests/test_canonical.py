@@ -114,7 +114,8 @@ def test_regions_present_and_rigid_weights(face):
     for name in ("lips_outer", "lips_inner", "upper_lip", "lower_lip", "left_eye_contour", "left_eye_upper_lid",
                  "left_eye_lower_lid", "right_eyebrow", "nose", "left_cheek", "jaw_line", "forehead"):
         assert len(face.regions[name]) > 0, name
-    assert not set(face.regions["upper_lip"]) - set(face.regions["lower_lip"]) & set(face.regions["lips_inner"]) - {78, 308} == set()
+    # upper and lower lips meet only at the mouth corners
+    assert set(face.regions["upper_lip"]) & set(face.regions["lower_lip"]) <= {61, 291, 78, 308}
     w = face.rigid_weights
     assert w.shape == (468,) and w.min() >= 0 and w.max() == pytest.approx(1.0)
     assert w[face.regions["forehead"]].mean() > w[face.regions["lower_lip"]].mean()
