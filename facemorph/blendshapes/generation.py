@@ -1,0 +1,313 @@
+"""Automatic blendshape generation: fit every frame, and grow the model when it cannot express one.
+
+Policies
+--------
+``paper``
+    The seed method, exactly: after fitting, when the frame's sum of squared vertex errors passes
+    ``tolerance_sse`` (cm^2), add the frame's full delta (frame - neutral) once per vertex group.
+``default``
+    facemorph's policy. The fit residual is regularised (Laplacian smoothing, lip contact): what is
+    left is the expression the basis misses, without the landmark noise. Only groups where that
+    passes ``threshold_mm`` (RMS over the group) get a shape: the regularised residual, or the
+    regularised full delta with ``source="delta"``, and only if it is novel: at least ``novelty`` of
+    its norm lies outside the span of the existing shapes.
+    Frames whose error is implausibly large (``max_plausible_mm``: tracking failure, occlusion) never
+    create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
+    skipped when every shape is in use.
+
+Both refit the frame after adding, so the reported weights and error include the new shapes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..validation import check_faces, check_vertices
+from .groups import resolve_groups
+from .model import BlendshapeModel
+from .neutral import estimate_neutral
+from .regularise import DEFAULT_LAMBDA_CM2, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
+from .solver import BoundedSolver, FitResult
+
+log = logging.getLogger(__name__)
+
+POLICIES = ("default", "paper")
+SOURCES = ("residual", "delta")
+#: Usage (exponential moving average of a shape's weight) below which a shape may be pruned.
+PRUNE_USAGE = 0.01
+#: Time constant of the usage average, in frames (~10 s at 30 fps).
+USAGE_FRAMES = 300.0
+
+
+@dataclass
+class GenerationSettings:
+    """How the model grows. Units: mm for ``threshold_mm``, cm^2 for ``tolerance_sse``."""
+
+    policy: str = "default"
+    threshold_mm: float = 1.0
+    tolerance_sse: float | None = None
+    groups: str = "three"
+    max_shapes: int = 60
+    source: str = "residual"
+    smoothing: float = DEFAULT_LAMBDA_CM2
+    lip_contact: bool = True
+    novelty: float = 0.3
+    max_plausible_mm: float = 15.0
+    l2: float = 1e-4
+    lt: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy: expected one of {POLICIES}, got {self.policy!r}")
+        if self.source not in SOURCES:
+            raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
+        if not self.threshold_mm > 0:
+            raise ValueError(f"threshold_mm: expected > 0 mm, got {self.threshold_mm}")
+        if self.tolerance_sse is not None and not self.tolerance_sse > 0:
+            raise ValueError(f"tolerance_sse: expected > 0 cm^2, got {self.tolerance_sse}")
+        if self.max_shapes < 1:
+            raise ValueError(f"max_shapes: expected >= 1, got {self.max_shapes}")
+        if not 0 <= self.novelty < 1:
+            raise ValueError(f"novelty: expected in [0, 1), got {self.novelty}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SequenceFit:
+    """Per-frame results of a fitted sequence (T frames, k shapes at the end).
+
+    ``weights`` (T, k) float32 in [0, 1] (a shape added later has weight 0 before it existed);
+    ``valid`` (T,) bool: frames that were fitted (NaN frames are gaps, with NaN weights and errors);
+    ``rms_mm``, ``max_mm``, ``sse_cm2`` (T,); ``group_rms_mm`` (T, g); ``added_at`` frame indices.
+    """
+
+    weights: NDArray[np.float32]
+    valid: NDArray[np.bool_]
+    rms_mm: NDArray[np.float64]
+    max_mm: NDArray[np.float64]
+    sse_cm2: NDArray[np.float64]
+    group_rms_mm: NDArray[np.float64]
+    added_at: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        ok = self.valid & np.isfinite(self.rms_mm)
+        rms = self.rms_mm[ok]
+        return {"frames": len(self.valid), "blendshapes": int(self.weights.shape[1]),
+                "rms_mm_median": round(float(np.median(rms)), 4) if rms.size else None,
+                "rms_mm_p95": round(float(np.quantile(rms, 0.95)), 4) if rms.size else None,
+                "added_at": [int(i) for i in self.added_at]}
+
+
+class AutoGenerator:
+    """The online loop: holds the growing model, its factorised solver and the regulariser.
+
+    Parameters
+    ----------
+    model
+        The starting model (its neutral, faces and groups; it may already have shapes).
+    settings
+        :class:`GenerationSettings`.
+    vertex_weights
+        (n,) per-vertex fit weighting M; default uniform.
+    """
+
+    def __init__(self, model: BlendshapeModel, settings: GenerationSettings | None = None,
+                 vertex_weights: NDArray[np.float64] | None = None) -> None:
+        self.settings = settings or GenerationSettings()
+        self.model = model
+        self.solver = BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt)
+        s = self.settings
+        self.smoother = (LaplacianSmoother(model.neutral, model.faces, s.smoothing)
+                         if s.policy == "default" and s.smoothing > 0 and len(model.faces) else None)
+        self.lip_pairs = inner_lip_pairs() if model.n_vertices == 468 else np.zeros((0, 2), np.int64)
+        self.usage = np.zeros(model.n_shapes)
+        self.added_at: list[int] = []
+        self.generate = True
+        self._counter = model.n_shapes
+
+    # --- shapes -----------------------------------------------------------------------------------
+
+    def _install(self, model: BlendshapeModel) -> None:
+        grew = model.n_shapes > self.model.n_shapes and model.deltas[: self.model.n_shapes].shape == self.model.deltas.shape
+        if grew and np.array_equal(model.deltas[: self.model.n_shapes], self.model.deltas):
+            self.solver.add_shape(model)
+        else:
+            prev = self.solver.prev
+            self.solver = BoundedSolver(model, self.solver.mass, l2=self.settings.l2, lt=self.settings.lt)
+            self.solver.prev = prev[: model.n_shapes] if len(prev) >= model.n_shapes else np.zeros(model.n_shapes)
+        self.usage = np.concatenate([self.usage, np.full(model.n_shapes - len(self.usage), 1.0)])[: model.n_shapes]
+        self.model = model
+
+    def add_shape(self, delta: NDArray[np.float64], group: int, name: str | None = None) -> None:
+        """Add one shape (raw delta, cm) to the model, as is."""
+        self._counter += 1
+        name = name or f"shape{self._counter:03d}_{self.model.group_names[group]}"
+        self._install(self.model.with_shape(delta, name, group))
+
+    def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None) -> int:
+        """Manual add: the frame's full delta for one group (or every group); returns shapes added."""
+        groups = range(len(self.model.group_weights)) if group is None else [group]
+        raw = check_vertices("frame", frame, self.model.n_vertices) - self.model.neutral
+        for g in groups:
+            self.add_shape(self._process(raw, frame), g)
+        return len(groups)
+
+    def _process(self, raw: NDArray[np.float64], frame: NDArray[np.float64]) -> NDArray[np.float64]:
+        d = self.smoother(raw) if self.smoother is not None else raw
+        if self.settings.lip_contact and self.settings.policy == "default":
+            d = apply_lip_contact(d, raw, frame, self.lip_pairs)
+        return d
+
+    def _novelty(self, eff: NDArray[np.float64]) -> float:
+        """Share of ``eff``'s (M-weighted) norm outside the span of the current effective shapes."""
+        m3 = self.solver._m3
+        v = eff.reshape(-1)
+        norm2 = float(v @ (m3 * v))
+        if norm2 <= 0:
+            return 0.0
+        if self.solver.k == 0:
+            return 1.0
+        b = self.solver._am @ v
+        coef = np.linalg.solve(self.solver.hessian(), b)
+        proj = coef @ self.solver._a
+        r = v - proj
+        return float(np.sqrt(max(r @ (m3 * r), 0.0) / norm2))
+
+    def _make_room(self) -> bool:
+        if self.model.n_shapes < self.settings.max_shapes:
+            return True
+        j = int(np.argmin(self.usage))
+        if self.usage[j] > PRUNE_USAGE:
+            return False
+        log.info("pruning %s (usage %.4f) to make room", self.model.names[j], self.usage[j])
+        self._install(self.model.without_shapes([j]))
+        return True
+
+    # --- the loop ---------------------------------------------------------------------------------
+
+    def step(self, frame: NDArray[np.float64], index: int = -1) -> FitResult:
+        """Fit one frame (n, 3) cm; grow the model if the policy says so; return the final fit."""
+        res = self.solver.fit(frame)
+        s = self.settings
+        if self.generate and res.rms_mm <= s.max_plausible_mm:
+            added = self._grow(frame, res)
+            if added:
+                self.added_at.append(index)
+                res = self.solver.fit(frame)
+        if self.model.n_shapes:
+            decay = 1.0 / USAGE_FRAMES
+            self.usage = (1 - decay) * self.usage + decay * res.weights
+        return res
+
+    def _grow(self, frame: NDArray[np.float64], res: FitResult) -> int:
+        s = self.settings
+        gw = self.model.group_weights
+        if s.policy == "paper":
+            tol = s.tolerance_sse if s.tolerance_sse is not None else (s.threshold_mm / 10.0) ** 2 * len(frame)
+            if res.sse_cm2 <= tol:
+                return 0
+            raw = frame - self.model.neutral
+            n = 0
+            for g in range(len(gw)):
+                if self.model.n_shapes >= s.max_shapes:
+                    break
+                self.add_shape(raw, g)
+                n += 1
+            return n
+        # Decide on the regularised residual: the expression the basis misses, without the landmark
+        # noise (which alone would pass any threshold near the noise level).
+        missed = self._process(res.residual, frame)
+        e2 = (missed**2).sum(axis=1)
+        signal_mm = 10.0 * np.sqrt((gw @ e2) / np.maximum(gw.sum(axis=1), 1e-300))
+        over = np.flatnonzero(signal_mm > s.threshold_mm)
+        if s.tolerance_sse is not None and res.sse_cm2 <= s.tolerance_sse:
+            over = over[:0]
+        if not len(over):
+            return 0
+        d = missed if s.source == "residual" else self._process(frame - self.model.neutral, frame)
+        n = 0
+        for g in over[np.argsort(-signal_mm[over])]:
+            eff = gw[g][:, None] * d
+            if self._novelty(eff) < s.novelty or not self._make_room():
+                continue
+            self.add_shape(d, int(g))
+            n += 1
+        return n
+
+    def run(self, frames: NDArray[np.float64]) -> SequenceFit:
+        """Step through (T, n, 3) frames; NaN frames are gaps."""
+        return _collect(self, frames, grow=True)
+
+
+def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> SequenceFit:
+    t = len(frames)
+    g = len(gen.model.group_weights)
+    rows: list[NDArray[np.float64] | None] = []
+    rms, mx, sse = np.full(t, np.nan), np.full(t, np.nan), np.full(t, np.nan)
+    grp = np.full((t, g), np.nan)
+    valid = np.isfinite(frames).all(axis=(1, 2))
+    gen.generate = grow and gen.generate
+    for i in range(t):
+        if not valid[i]:
+            rows.append(None)
+            continue
+        res = gen.step(frames[i], i)
+        rows.append(res.weights)
+        rms[i], mx[i], sse[i], grp[i] = res.rms_mm, res.max_mm, res.sse_cm2, res.group_rms_mm
+    k = gen.model.n_shapes
+    w = np.full((t, k), np.nan, np.float32)
+    for i, r in enumerate(rows):
+        if r is not None:
+            w[i, :] = 0.0
+            w[i, : len(r)] = r[:k]
+    return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at))
+
+
+def initial_model(neutral: NDArray[np.float64], faces: NDArray[np.int64], groups: str = "three") -> BlendshapeModel:
+    """An empty model on ``neutral`` with the vertex groups of ``groups`` (a preset or TOML path)."""
+    names, weights = resolve_groups(groups, neutral, faces)
+    return BlendshapeModel(neutral=neutral, faces=faces, group_weights=weights, group_names=names)
+
+
+def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDArray[np.float64] | None = None,
+            settings: GenerationSettings | None = None, neutral_frames: slice | None = None,
+            ) -> tuple[BlendshapeModel, SequenceFit]:
+    """One call: estimate the neutral if needed, then generate a model online over ``frames``.
+
+    Parameters
+    ----------
+    frames
+        (T, n, 3) float64 cm; NaN frames are gaps.
+    faces
+        (m, 3) int64 triangles.
+    neutral
+        (n, 3) cm; default estimated robustly from ``neutral_frames`` (default all frames).
+    """
+    settings = settings or GenerationSettings()
+    frames = np.asarray(frames, np.float64)
+    if frames.ndim != 3 or frames.shape[2] != 3 or len(frames) == 0:
+        raise ValueError(f"frames: expected a non-empty (T, n, 3) array, got {frames.shape}")
+    n = frames.shape[1]
+    faces = check_faces("faces", faces, n)
+    if neutral is None:
+        neutral, _ = estimate_neutral(frames, neutral_frames)
+    neutral = check_vertices("neutral", neutral, n)
+    gen = AutoGenerator(initial_model(neutral, faces, settings.groups), settings)
+    fit = gen.run(frames)
+    return gen.model, fit
+
+
+def fit_sequence(model: BlendshapeModel, frames: NDArray[np.float64], l2: float = 1e-4, lt: float = 0.0) -> SequenceFit:
+    """Fit (T, n, 3) frames with the model frozen."""
+    frames = np.asarray(frames, np.float64)
+    if frames.ndim != 3 or frames.shape[1:] != (model.n_vertices, 3):
+        raise ValueError(f"frames: expected (T, {model.n_vertices}, 3) to match the model, got {frames.shape}")
+    gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0))
+    gen.generate = False
+    return _collect(gen, frames, grow=False)

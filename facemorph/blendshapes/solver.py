@@ -1,0 +1,226 @@
+"""Bounded least-squares blendshape fitting.
+
+Per frame, with ``A`` the (3n, k) matrix of effective deltas and ``M`` per-vertex weights:
+
+    a = argmin ||F - S(a)||^2_M + l2 ||a||^2 + lt ||a - a_prev||^2,   0 <= a <= 1
+
+The normal matrix ``H = A^T M A + (l2 + lt) I`` is precomputed once per model (and grown by one
+row and column when a shape is added); each frame solves the box-constrained QP
+``min 1/2 a^T H a - c^T a`` with ``c = A^T M (F - B0) + lt a_prev`` exactly, by a primal active-set
+method warm-started from the previous frame's active set. A frame costs one (3n x k) product plus a
+few small Cholesky solves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dpotrf, dpotrs
+
+from ..tolerances import GRAM_RIDGE_REL, KKT_RTOL
+from ..validation import as_array, check_vertices
+from .model import BlendshapeModel
+
+#: Upper bound on active-set iterations; each one fixes or frees a variable, so 3k is ample.
+MAX_ITER_PER_SHAPE = 3
+#: Armijo sufficient-decrease constant and the smallest backtracking step (standard choices).
+ARMIJO = 1e-4
+MIN_STEP = 1e-12
+
+
+@dataclass
+class FitResult:
+    """One frame's fit.
+
+    Attributes
+    ----------
+    weights : (k,) float64 in [0, 1]
+    rms_mm : float
+        Root mean square vertex error, mm.
+    max_mm : float
+        Largest vertex error, mm.
+    sse_cm2 : float
+        The paper's sum of squared vertex errors, cm^2.
+    group_rms_mm : (g,) float64
+        RMS error within each vertex group (weighted by the group's weights), mm.
+    residual : (n, 3) float64
+        F - S(a), cm.
+    """
+
+    weights: NDArray[np.float64]
+    rms_mm: float
+    max_mm: float
+    sse_cm2: float
+    group_rms_mm: NDArray[np.float64]
+    residual: NDArray[np.float64]
+
+
+def _cholesky(h: NDArray[np.float64]) -> NDArray[np.float64]:
+    c, info = dpotrf(h, lower=1, clean=0, overwrite_a=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"normal matrix not positive definite (dpotrf info {info})")
+    return c
+
+
+class FactorCache:
+    """Cholesky factors of principal submatrices of one H, keyed by the free set.
+
+    Along a coherent sequence the free set at the solution rarely changes between frames, so the
+    factor of the last few free sets is reused (LAPACK directly: this is the per-frame loop).
+    """
+
+    def __init__(self, h: NDArray[np.float64], size: int = 16) -> None:
+        self.h = h
+        self.size = size
+        self._factors: dict[bytes, NDArray[np.float64]] = {}
+
+    def solve(self, free: NDArray[np.bool_], rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+        key = free.tobytes()
+        c = self._factors.get(key)
+        if c is None:
+            c = _cholesky(self.h[free][:, free])
+            if len(self._factors) >= self.size:
+                self._factors.pop(next(iter(self._factors)))
+            self._factors[key] = c
+        return dpotrs(c, rhs, lower=1)[0]
+
+
+def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0, hi: float = 1.0,
+                 x0: NDArray[np.float64] | None = None, factors: FactorCache | None = None) -> NDArray[np.float64]:
+    """Exact minimiser of ``1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi``, H symmetric positive definite.
+
+    Projected Newton (Bertsekas 1982): variables at a bound whose gradient pushes outward are held;
+    a Newton step on the others is projected onto the box with an Armijo backtrack along the projection
+    arc. Once the binding set is right the full step lands on the exact solution of the free system,
+    so the result is exact (to round-off), and a warm start from the previous frame needs one or two
+    rounds. Many variables can join or leave the bounds in one round. ``factors`` (for this ``h``)
+    reuses Cholesky factors across calls.
+    """
+    k = len(c)
+    if k == 0:
+        return np.zeros(0)
+    if factors is None:
+        factors = FactorCache(h)
+    x = np.zeros(k) if x0 is None else np.minimum(np.maximum(np.asarray(x0, np.float64), lo), hi)
+    tol = KKT_RTOL * float(np.abs(c).max())  # relative to the problem; 0 when c = 0 (then g = 0 too)
+    hx = h @ x
+    fx = 0.5 * x @ hx - c @ x
+    for _ in range(MAX_ITER_PER_SHAPE * k + 10):
+        g = hx - c
+        bind = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+        free = ~bind
+        gf = g[free]
+        # the projected gradient (g on the free variables) vanishes at the solution
+        if gf.size == 0 or np.abs(gf).max() <= tol:
+            break
+        d = np.zeros(k)
+        d[free] = -factors.solve(free, gf)
+        alpha = 1.0
+        while True:
+            xn = np.minimum(np.maximum(x + alpha * d, lo), hi)
+            hxn = h @ xn
+            fn = 0.5 * xn @ hxn - c @ xn
+            if fn <= fx + ARMIJO * (g @ (xn - x)) or alpha < MIN_STEP:
+                break
+            alpha *= 0.5
+        if fn >= fx and np.array_equal(xn, x):
+            break
+        x, hx, fx = xn, hxn, fn
+    return x
+
+
+class BoundedSolver:
+    """A factorised fitting problem for one model; fits frames fast and grows with the model.
+
+    Parameters
+    ----------
+    model
+        The blendshape model.
+    vertex_weights
+        (n,) per-vertex weighting M (mass or confidence); default uniform.
+    l2
+        Ridge weight on ``||a||^2`` (units of cm^2 per unit weight^2).
+    lt
+        Temporal weight on ``||a - a_prev||^2``.
+    """
+
+    def __init__(self, model: BlendshapeModel, vertex_weights: ArrayLike | None = None,
+                 l2: float = 0.0, lt: float = 0.0) -> None:
+        n = model.n_vertices
+        m = np.ones(n) if vertex_weights is None else as_array("vertex_weights", vertex_weights, np.float64)
+        if m.shape != (n,) or np.any(m < 0) or not np.any(m > 0):
+            raise ValueError(f"vertex_weights: expected ({n},) non-negative, not all zero, got {m.shape}")
+        if l2 < 0 or lt < 0:
+            raise ValueError(f"l2, lt: expected >= 0, got {l2}, {lt}")
+        self.model = model
+        self.l2, self.lt = float(l2), float(lt)
+        self.mass = m
+        self._m3 = np.repeat(m, 3)
+        self._neutral = model.neutral.reshape(-1)
+        self._gw = model.group_weights
+        self._gw_sum = np.maximum(self._gw.sum(axis=1), 1e-300)
+        eff = model.effective_deltas().reshape(model.n_shapes, 3 * n)
+        self._a = eff  # (k, 3n)
+        self._am = eff * self._m3  # (k, 3n): rows of A^T M
+        self._gram = self._am @ eff.T
+        self._h = self._make_hessian()
+        self._factors = FactorCache(self._h)
+        self.prev = np.zeros(model.n_shapes)
+
+    @property
+    def k(self) -> int:
+        return len(self._a)
+
+    def add_shape(self, model: BlendshapeModel) -> None:
+        """Adopt ``model``, which is this solver's model plus new shapes at the end (incremental Gram)."""
+        new = model.effective_deltas().reshape(model.n_shapes, 3 * model.n_vertices)[self.k :]
+        if model.n_vertices != self.model.n_vertices or len(new) == 0:
+            raise ValueError("model: expected the solver's model with shapes appended")
+        new_m = new * self._m3
+        cross = self._am @ new.T
+        gram = np.block([[self._gram, cross], [cross.T, new_m @ new.T]])
+        self._a = np.concatenate([self._a, new])
+        self._am = np.concatenate([self._am, new_m])
+        self._gram = gram
+        self._h = self._make_hessian()
+        self._factors = FactorCache(self._h)
+        self.prev = np.concatenate([self.prev, np.zeros(len(new))])
+        self.model = model
+
+    def hessian(self) -> NDArray[np.float64]:
+        """The QP's (k, k) normal matrix, precomputed."""
+        return self._h
+
+    def _make_hessian(self) -> NDArray[np.float64]:
+        k = len(self._gram)
+        ridge = GRAM_RIDGE_REL * (np.trace(self._gram) / max(k, 1) + 1e-300)
+        return self._gram + (self.l2 + self.lt + ridge) * np.eye(k)
+
+    def solve(self, frame: NDArray[np.float64], prev: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Weights (k,) for one frame (n, 3) cm; ``prev`` defaults to the last frame's weights."""
+        prev = self.prev if prev is None else prev
+        c = self._am @ (frame.reshape(-1) - self._neutral)
+        if self.lt:
+            c = c + self.lt * prev
+        a = solve_box_qp(self._h, c, x0=prev, factors=self._factors)
+        self.prev = a
+        return a
+
+    def fit(self, frame: ArrayLike, prev: NDArray[np.float64] | None = None) -> FitResult:
+        """Fit one frame (n, 3) cm and report its errors."""
+        f = check_vertices("frame", frame, self.model.n_vertices)
+        a = self.solve(f, prev)
+        recon = self._neutral + a @ self._a
+        return self.report(f, a, recon.reshape(-1, 3))
+
+    def report(self, frame: NDArray[np.float64], a: NDArray[np.float64], recon: NDArray[np.float64]) -> FitResult:
+        r = frame - recon
+        e2 = (r**2).sum(axis=1)
+        group = np.sqrt((self._gw @ e2) / self._gw_sum) * 10.0
+        return FitResult(a, float(np.sqrt(e2.mean()) * 10.0), float(np.sqrt(e2.max()) * 10.0),
+                         float(e2.sum()), group, r)
+
+    def reset(self) -> None:
+        self.prev = np.zeros(self.k)

@@ -1,0 +1,132 @@
+"""Synthetic faces and performances with known ground truth, for tests, demos and benchmarks.
+
+Expression fields are smooth displacement fields (cm) on the canonical face, driven by its regions:
+``jaw_open``, ``smile_left``, ``smile_right``, ``brow_raise``, ``blink_left``, ``blink_right`` and
+``pucker``. A performance is ``neutral + sum_j w_j(t) * field_j`` with sparse, smooth weight
+trajectories in [0, 1] plus Gaussian landmark noise, and an optional head motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .canonical import load_canonical_face
+
+FIELD_NAMES = ("jaw_open", "smile_left", "smile_right", "brow_raise", "blink_left", "blink_right", "pucker")
+
+
+def _falloff(d: NDArray[np.float64], radius: float) -> NDArray[np.float64]:
+    """Smooth bump: 1 at d = 0, 0 for d >= radius (C1)."""
+    u = np.clip(d / radius, 0.0, 1.0)
+    return (1 - u**2) ** 2
+
+
+def expression_fields() -> dict[str, NDArray[np.float64]]:
+    """The named displacement fields (468, 3), cm, on the canonical face."""
+    face = load_canonical_face()
+    v = face.vertices
+    r = face.regions
+    fields: dict[str, NDArray[np.float64]] = {}
+    mouth_y = v[[61, 291], 1].mean()
+    lower_lip = face.region_mask("lower_lip")
+    below = np.clip((mouth_y - v[:, 1]) / 1.0, 0, 1) * _falloff(np.abs(v[:, 0]), 7.5)
+    below[lower_lip] = 1.0
+    jaw = np.zeros_like(v)
+    jaw[:, 1] = -1.5 * below
+    jaw[:, 2] = -0.3 * below
+    fields["jaw_open"] = jaw
+    for side, corner in (("left", 291), ("right", 61)):
+        d = np.linalg.norm(v - v[corner], axis=1)
+        w = _falloff(d, 2.5)
+        f = np.zeros_like(v)
+        f[:, 1] = 0.5 * w
+        f[:, 0] = 0.35 * w * np.sign(v[corner, 0])
+        f[:, 2] = -0.15 * w
+        fields[f"smile_{side}"] = f
+    brows = face.region_mask("left_eyebrow", "right_eyebrow")
+    eye_top = v[np.concatenate([r["left_eye_contour"], r["right_eye_contour"]]), 1].max()
+    up = np.clip((v[:, 1] - eye_top) / 1.0, 0, 1) * _falloff(np.maximum(v[:, 1] - v[brows, 1].mean(), 0), 5.0)
+    brow = np.zeros_like(v)
+    brow[:, 1] = 0.8 * up
+    fields["brow_raise"] = brow
+    for side in ("left", "right"):
+        upper, lower = r[f"{side}_eye_upper_lid"], r[f"{side}_eye_lower_lid"]
+        contour = r[f"{side}_eye_contour"]
+        centre = v[contour].mean(axis=0)
+        width = np.ptp(v[contour, 0])
+        f = np.zeros_like(v)
+        # lids meet at the lower lid's height: each upper-lid vertex drops to the lower lid below it
+        target = np.interp(v[upper, 0], np.sort(v[lower, 0]), v[lower, 1][np.argsort(v[lower, 0])])
+        drop = np.minimum(target - v[upper, 1], 0.0)
+        near = _falloff(np.linalg.norm((v[:, :2] - centre[:2]) / [width, width * 0.6], axis=1), 1.0)
+        f[:, 1] = near * drop.mean() * 0.6
+        f[upper, 1] = drop
+        f[contour[np.isin(contour, [33, 133, 263, 362])], :] = 0.0
+        fields[f"blink_{side}"] = f
+    lips = face.region_mask("upper_lip", "lower_lip", "lips_outer")
+    mouth_c = v[[61, 291, 0, 17]].mean(axis=0)
+    w = _falloff(np.linalg.norm(v - mouth_c, axis=1), 3.0)
+    w[lips] = 1.0
+    f = np.zeros_like(v)
+    f[:, 2] = 0.6 * w
+    f[:, 0] = -0.35 * w * np.tanh(v[:, 0] - mouth_c[0])
+    fields["pucker"] = f
+    return fields
+
+
+@dataclass
+class SyntheticPerformance:
+    """A mesh sequence with its ground truth.
+
+    ``frames`` (T, 468, 3) cm with noise; ``clean`` without; ``weights`` (T, k) in [0, 1];
+    ``fields`` (k, 468, 3); ``names`` (k,); ``neutral`` (468, 3); ``faces`` (m, 3); ``fps``.
+    """
+
+    frames: NDArray[np.float64]
+    clean: NDArray[np.float64]
+    weights: NDArray[np.float64]
+    fields: NDArray[np.float64]
+    names: list[str]
+    neutral: NDArray[np.float64]
+    faces: NDArray[np.int64]
+    fps: float
+
+
+def sparse_trajectories(t: int, k: int, rng: np.random.Generator, fps: float = 30.0,
+                        max_active: int = 4, hold_s: tuple[float, float] = (0.5, 2.0),
+                        neutral_s: float = 1.0) -> NDArray[np.float64]:
+    """(t, k) weights in [0, 1]: smooth bumps, at most ``max_active`` shapes active at once.
+
+    The first ``neutral_s`` seconds are neutral (all zero), as a capture starts.
+    """
+    w = np.zeros((t, k))
+    start = int(neutral_s * fps)
+    i = start
+    while i < t:
+        n_active = rng.integers(1, max_active + 1)
+        which = rng.choice(k, size=min(n_active, k), replace=False)
+        dur = int(rng.uniform(*hold_s) * fps)
+        ts = np.arange(dur)
+        bump = np.sin(np.pi * ts / max(dur - 1, 1)) ** 2  # 0 -> 1 -> 0, smooth
+        for j in which:
+            amp = rng.uniform(0.4, 1.0)
+            end = min(i + dur, t)
+            w[i:end, j] = np.maximum(w[i:end, j], amp * bump[: end - i])
+        i += int(dur * rng.uniform(0.6, 1.0))
+    return np.clip(w, 0.0, 1.0)
+
+
+def synthetic_performance(frames: int = 300, fps: float = 30.0, noise_mm: float = 0.5, seed: int = 0,
+                          names: tuple[str, ...] = FIELD_NAMES, max_active: int = 3) -> SyntheticPerformance:
+    """A random performance of the named expression fields on the canonical face."""
+    rng = np.random.default_rng(seed)
+    face = load_canonical_face()
+    all_fields = expression_fields()
+    fields = np.stack([all_fields[n] for n in names])
+    w = sparse_trajectories(frames, len(names), rng, fps, max_active=max_active)
+    clean = face.vertices + np.einsum("tk,knc->tnc", w, fields)
+    noisy = clean + rng.normal(0.0, noise_mm / 10.0, clean.shape)
+    return SyntheticPerformance(noisy, clean, w, fields, list(names), face.vertices.copy(), face.faces.copy(), fps)
