@@ -151,6 +151,51 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_slice(text: str | None) -> slice | None:
+    if not text:
+        return None
+    try:
+        a, b = text.split(":")
+        return slice(int(a) if a else None, int(b) if b else None)
+    except ValueError:
+        raise UserError(f"--neutral-frames: expected A:B frame indices, got {text!r}") from None
+
+
+def cmd_autogen(args: argparse.Namespace) -> int:
+    from .blendshapes import GenerationSettings, autogen
+    from .sequence import load_sequence
+
+    seq = load_sequence(args.sequence, allow_gaps=args.gaps)
+    settings = GenerationSettings(policy=args.policy, threshold_mm=args.threshold, tolerance_sse=args.tolerance_sse,
+                                  groups=args.groups, max_shapes=args.max_shapes, source=args.source,
+                                  smoothing=args.smoothing)
+    model, fit = autogen(seq.frames, seq.faces, seq.neutral, settings, _parse_slice(args.neutral_frames))
+    model.save(args.output)
+    summary = fit.summary()
+    _emit(args, summary, f"{summary['frames']} frames -> {summary['blendshapes']} blendshapes, "
+          f"RMS median {summary['rms_mm_median']} mm, p95 {summary['rms_mm_p95']} mm -> {args.output}")
+    return 0
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    from .blendshapes import BlendshapeModel, fit_sequence
+    from .files import save_npz
+    from .sequence import load_sequence
+
+    model = BlendshapeModel.load(args.model)
+    seq = load_sequence(args.sequence, allow_gaps=args.gaps)
+    if seq.frames.shape[1] != model.n_vertices:
+        raise UserError(f"{args.sequence}: frames have {seq.frames.shape[1]} vertices, "
+                        f"the model {args.model} has {model.n_vertices}")
+    fit = fit_sequence(model, seq.frames)
+    save_npz(args.output, {"weights": fit.weights, "rms_mm": fit.rms_mm, "valid": fit.valid,
+                           "names": np.array(model.names, dtype=np.str_)})
+    summary = fit.summary()
+    _emit(args, summary, f"{summary['frames']} frames fitted with {summary['blendshapes']} shapes, "
+          f"RMS median {summary['rms_mm_median']} mm -> {args.output}")
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------------------
 
 
@@ -163,6 +208,19 @@ def _add_source_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror", action="store_true", help="un-mirror a selfie-view camera")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per network (default 1)")
     p.add_argument("--fov", type=float, default=63.0, help="camera vertical field of view, degrees")
+
+
+def _add_generation_args(p: argparse.ArgumentParser) -> None:
+    from .blendshapes.generation import POLICIES, SOURCES, GenerationSettings
+
+    d = GenerationSettings()
+    p.add_argument("--threshold", type=float, default=d.threshold_mm, help="generation threshold, mm RMS")
+    p.add_argument("--tolerance-sse", type=float, default=None, help="the paper's tolerance, cm^2 (sum of squares)")
+    p.add_argument("--policy", choices=POLICIES, default=d.policy)
+    p.add_argument("--groups", default=d.groups, help="none|halves|three|five or a groups .toml file")
+    p.add_argument("--max-shapes", type=int, default=d.max_shapes)
+    p.add_argument("--source", choices=SOURCES, default=d.source, help="new shapes from the residual or full delta")
+    p.add_argument("--smoothing", type=float, default=d.smoothing, help="Laplacian smoothing, cm^2 (0: off)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -187,6 +245,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     _add_source_args(p)
     p.set_defaults(func=cmd_landmarks)
+
+    p = sub.add_parser("autogen", help="generate a blendshape model from a mesh sequence")
+    p.add_argument("sequence", help="SEQ.npz: frames (T,n,3) cm, faces (m,3), optional neutral (n,3)")
+    p.add_argument("-o", "--output", required=True, help="MODEL.npz")
+    _add_generation_args(p)
+    p.add_argument("--neutral-frames", help="A:B: estimate the neutral from these frames (default all)")
+    p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_autogen)
+
+    p = sub.add_parser("fit", help="fit a mesh sequence with a frozen model")
+    p.add_argument("model", help="MODEL.npz")
+    p.add_argument("sequence", help="SEQ.npz")
+    p.add_argument("-o", "--output", required=True, help="WEIGHTS.npz: weights (T,k), rms_mm (T,)")
+    p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("demo", help="run the main job on an embedded default")
     p.add_argument("-o", "--output", default="facemorph-demo", help="output folder")

@@ -161,7 +161,7 @@ class AutoGenerator:
     def _process(self, raw: NDArray[np.float64], frame: NDArray[np.float64]) -> NDArray[np.float64]:
         d = self.smoother(raw) if self.smoother is not None else raw
         if self.settings.lip_contact and self.settings.policy == "default":
-            d = apply_lip_contact(d, raw, frame, self.lip_pairs)
+            d = apply_lip_contact(d, raw, frame, self.model.neutral, self.lip_pairs)
         return d
 
     def _novelty(self, eff: NDArray[np.float64]) -> float:

@@ -27,7 +27,8 @@ from ..canonical import load_canonical_face
 #: Default smoothing strength for the 468 face: about a 0.3 cm length scale, below the ~1 cm scale of
 #: expression features and above the ~0.1-0.2 cm landmark spacing noise.
 DEFAULT_LAMBDA_CM2 = 0.1
-#: Two inner-lip vertices closer than this (cm) count as touching.
+#: An inner-lip pair counts as closed when its gap is at most the neutral's gap plus this (cm): the
+#: network's neutral lips are 1.5-2.3 mm apart, and a parted mouth opens by several mm.
 LIP_CONTACT_CM = 0.1
 
 
@@ -100,17 +101,19 @@ def inner_lip_pairs() -> NDArray[np.int64]:
 
 
 def apply_lip_contact(delta: NDArray[np.float64], raw: NDArray[np.float64], frame: NDArray[np.float64],
-                      pairs: NDArray[np.int64], contact_cm: float = LIP_CONTACT_CM) -> NDArray[np.float64]:
-    """Restore the raw delta's relative displacement at every inner-lip pair touching in ``frame``.
+                      neutral: NDArray[np.float64], pairs: NDArray[np.int64],
+                      contact_cm: float = LIP_CONTACT_CM) -> NDArray[np.float64]:
+    """Restore the raw delta's relative displacement at every inner-lip pair closed in ``frame``.
 
-    Splits the correction equally between the two lips, so the pair's midpoint keeps the processed
+    A pair is closed when its gap in the frame is at most its gap in the neutral plus ``contact_cm``.
+    The correction is split equally between the two lips, so the pair's midpoint keeps the processed
     (smoothed) motion.
     """
     if len(pairs) == 0 or pairs.max() >= len(frame):
         return np.array(delta, np.float64)
     out = np.array(delta, np.float64)
     up, lo = pairs[:, 0], pairs[:, 1]
-    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) < contact_cm
+    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) <= np.linalg.norm(neutral[up] - neutral[lo], axis=1) + contact_cm
     if not closed.any():
         return out
     up, lo = up[closed], lo[closed]

@@ -1,0 +1,289 @@
+"""The blendshape engine: model, bounded solver, groups, regulariser and generation policies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from facemorph.blendshapes import AutoGenerator, BlendshapeModel, BoundedSolver, GenerationSettings, autogen
+from facemorph.blendshapes.generation import fit_sequence, initial_model
+from facemorph.blendshapes.groups import harmonic_groups, load_groups_toml, preset_groups
+from facemorph.blendshapes.neutral import estimate_neutral
+from facemorph.blendshapes.regularise import LaplacianSmoother, apply_lip_contact, inner_lip_pairs
+from facemorph.blendshapes.solver import solve_box_qp
+from facemorph.canonical import load_canonical_face
+from facemorph.synthetic import expression_fields, synthetic_performance
+
+#: Exact recovery of noise-free combinations: far below any mesh-metric tolerance (cm).
+EXACT_CM = 1e-8
+
+
+@pytest.fixture(scope="module")
+def face():
+    return load_canonical_face()
+
+
+@pytest.fixture(scope="module")
+def field_model(face):
+    fields = expression_fields()
+    names = list(fields)
+    return BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                           group_names=["face"], deltas=np.stack([fields[n] for n in names]), names=names,
+                           shape_group=np.zeros(len(names), np.int64))
+
+
+def test_zero_weights_give_the_neutral(field_model):
+    assert np.array_equal(field_model.evaluate(np.zeros(field_model.n_shapes)), field_model.neutral)
+    many = field_model.evaluate(np.zeros((5, field_model.n_shapes)))
+    assert many.shape == (5, 468, 3) and np.array_equal(many[3], field_model.neutral)
+
+
+def test_evaluate_is_linear_in_weights(field_model):
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 0.5, (2, field_model.n_shapes))
+    lhs = field_model.evaluate(a + b) - field_model.neutral
+    rhs = (field_model.evaluate(a) - field_model.neutral) + (field_model.evaluate(b) - field_model.neutral)
+    assert np.allclose(lhs, rhs)
+
+
+def test_noise_free_combinations_recovered_exactly(field_model):
+    rng = np.random.default_rng(1)
+    solver = BoundedSolver(field_model)
+    for _ in range(20):
+        truth = np.clip(rng.uniform(-0.5, 1.2, field_model.n_shapes), 0, 1)
+        res = solver.fit(field_model.evaluate(truth))
+        assert np.allclose(res.weights, truth, atol=1e-7)
+        assert res.rms_mm < EXACT_CM * 10 and res.sse_cm2 < EXACT_CM**2 * 468
+        assert res.weights.min() >= 0 and res.weights.max() <= 1
+
+
+def test_bounds_always_hold_and_match_lsq_linear():
+    rng = np.random.default_rng(2)
+    for trial in range(100):
+        k = int(rng.integers(1, 25))
+        a = rng.normal(size=(int(rng.integers(k, 60)), k))
+        b = rng.normal(size=len(a)) * 3
+        ridge = float(rng.choice([0.0, 0.1]))
+        x = solve_box_qp(a.T @ a + ridge * np.eye(k), a.T @ b, x0=rng.uniform(0, 1, k) if trial % 2 else None)
+        aug = np.vstack([a, np.sqrt(ridge) * np.eye(k)]) if ridge else a
+        ref = lsq_linear(aug, np.concatenate([b, np.zeros(k)]) if ridge else b, bounds=(0, 1),
+                         method="bvls", tol=1e-12).x
+        assert x.min() >= 0 and x.max() <= 1
+        assert np.abs(x - ref).max() < 1e-9
+
+
+def test_temporal_term_pulls_toward_previous(field_model):
+    truth = np.zeros(field_model.n_shapes)
+    truth[0] = 0.8
+    frame = field_model.evaluate(truth)
+    plain = BoundedSolver(field_model).fit(frame, prev=np.zeros(field_model.n_shapes)).weights[0]
+    damped = BoundedSolver(field_model, lt=1e3).fit(frame, prev=np.zeros(field_model.n_shapes)).weights[0]
+    assert plain == pytest.approx(0.8) and damped < plain
+
+
+def test_incremental_gram_equals_fresh(field_model):
+    first = field_model.without_shapes([5, 6])
+    solver = BoundedSolver(first)
+    solver.add_shape(field_model)
+    fresh = BoundedSolver(field_model)
+    assert np.allclose(solver.hessian(), fresh.hessian())
+    frame = field_model.evaluate(np.linspace(0, 1, field_model.n_shapes))
+    assert np.allclose(solver.fit(frame).weights, fresh.fit(frame).weights)
+
+
+def test_report_units(face):
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"])
+    frame = face.vertices + np.array([0.1, 0.0, 0.0])  # every vertex 1 mm off
+    res = BoundedSolver(model).fit(frame)
+    assert res.rms_mm == pytest.approx(1.0) and res.max_mm == pytest.approx(1.0)
+    assert res.sse_cm2 == pytest.approx(468 * 0.01)
+    assert res.group_rms_mm.tolist() == pytest.approx([1.0])
+
+
+def test_unseen_expression_adds_a_shape_seen_one_adds_none(face):
+    fields = expression_fields()
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "none"), GenerationSettings(threshold_mm=0.5))
+    gen.step(face.vertices + fields["jaw_open"], 0)
+    assert gen.model.n_shapes == 1 and gen.added_at == [0]
+    res = gen.step(face.vertices + 0.7 * fields["jaw_open"], 1)  # seen: the same expression, weaker
+    assert gen.model.n_shapes == 1 and res.rms_mm < 1.0 and res.weights[0] > 0.5
+    gen.step(face.vertices + fields["brow_raise"], 2)  # unseen
+    assert gen.model.n_shapes == 2 and gen.added_at == [0, 2]
+
+
+def test_group_shape_moves_nothing_outside_its_weights(face):
+    names, weights = preset_groups("three")
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"), GenerationSettings(threshold_mm=0.5))
+    fields = expression_fields()
+    gen.step(face.vertices + fields["jaw_open"] + fields["brow_raise"], 0)
+    assert gen.model.n_shapes >= 2
+    eff = gen.model.effective_deltas()
+    for j, g in enumerate(gen.model.shape_group):
+        outside = weights[g] == 0
+        assert outside.any() and np.abs(eff[j][outside]).max() == 0.0
+
+
+def test_groups_partition_of_unity_and_soft(face):
+    for preset in ("none", "halves", "three", "five"):
+        names, w = preset_groups(preset)
+        assert w.shape == (len(names), 468)
+        assert np.allclose(w.sum(axis=0), 1.0) and w.min() >= 0 and w.max() <= 1
+    names, w = preset_groups("halves")
+    assert w[names.index("left"), 263] == 1.0 and w[names.index("right"), 33] == 1.0
+    assert ((w > 0) & (w < 1)).any()  # a soft band, not a hard cut
+    with pytest.raises(ValueError, match="groups: expected one of"):
+        preset_groups("seven")
+    with pytest.raises(ValueError, match="468-vertex face"):
+        preset_groups("three", n_vertices=100)
+
+
+def test_groups_toml(tmp_path, face):
+    good = tmp_path / "g.toml"
+    good.write_text("# two groups\n[groups.top]\nvertices = [10, 151]\n[groups.bottom]\nvertices = [152, 17]\n")
+    names, w = load_groups_toml(good, face.vertices, face.faces)
+    assert names == ["top", "bottom"] and np.allclose(w.sum(axis=0), 1)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[groups.top]\nvertices = [10,, 151]\n")
+    with pytest.raises(ValueError, match=r"bad.toml.*line"):
+        load_groups_toml(bad, face.vertices, face.faces)
+    for text, msg in [("[other]\nx = 1\n", "unknown top-level"), ("[groups.a]\nverts = [1]\n", "only the key"),
+                      ("[groups.a]\nvertices = ['x']\n", "list of integers"),
+                      ("[groups.a]\nvertices = [9999]\n", r"in \[0, 468\)")]:
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=msg):
+            load_groups_toml(bad, face.vertices, face.faces)
+    with pytest.raises(ValueError, match="two groups' cores"):
+        harmonic_groups(face.vertices, face.faces, [np.array([1, 2]), np.array([2, 3])])
+
+
+def test_laplacian_smoothing_strips_noise_keeps_signal(face):
+    smoother = LaplacianSmoother(face.vertices, face.faces)
+    signal = expression_fields()["smile_left"]
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0, 0.05, signal.shape)
+    out = smoother(signal + noise)
+    # the noise's roughness drops by an order of magnitude
+    assert smoother.energy(out - smoother(signal)) < 0.35 * smoother.energy(noise)
+    # and the expression survives: the error to the clean signal is below the noise it started with
+    err = np.sqrt(((out - signal) ** 2).sum(axis=1).mean())
+    assert err < 0.8 * np.sqrt((noise**2).sum(axis=1).mean())
+    assert np.allclose(LaplacianSmoother(face.vertices, face.faces, lam=0)(signal), signal)
+    with pytest.raises(ValueError, match="order"):
+        LaplacianSmoother(face.vertices, face.faces, order=3)
+
+
+def test_lip_contact_keeps_closed_lips_closed(face):
+    pairs = inner_lip_pairs()
+    assert pairs.shape == (9, 2) and [13, 14] in pairs.tolist()
+    rng = np.random.default_rng(4)
+    smiled = expression_fields()["smile_left"]
+    raw = smiled + rng.normal(0, 0.05, smiled.shape)
+    processed = LaplacianSmoother(face.vertices, face.faces)(raw)
+    # the lips are at rest (closed) in the frame: every pair keeps the raw relative displacement
+    fixed = apply_lip_contact(processed, raw, face.vertices, face.vertices, pairs)
+    up, lo = pairs[:, 0], pairs[:, 1]
+    gap_raw = (raw[up] - raw[lo])
+    assert np.allclose(fixed[up] - fixed[lo], gap_raw)
+    assert not np.allclose(processed[up] - processed[lo], gap_raw)  # smoothing alone would open them
+    # a frame with the mouth open leaves the pairs alone
+    open_frame = face.vertices + expression_fields()["jaw_open"]
+    assert np.allclose(apply_lip_contact(processed, raw, open_frame, face.vertices, pairs)[up], processed[up])
+
+
+def test_paper_policy_defining_behaviour(face):
+    fields = expression_fields()
+    settings = GenerationSettings(policy="paper", tolerance_sse=1.0, groups="three")
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"), settings)
+    small = face.vertices + 0.05 * fields["smile_left"]  # SSE well under 1 cm^2
+    res = gen.step(small, 0)
+    assert gen.model.n_shapes == 0 and res.sse_cm2 < 1.0
+    big = face.vertices + fields["jaw_open"]
+    gen.step(big, 1)
+    # one shape per vertex group, each the frame's full delta
+    assert gen.model.n_shapes == 3 and gen.added_at == [1]
+    assert sorted(gen.model.shape_group.tolist()) == [0, 1, 2]
+    for d in gen.model.deltas:
+        assert np.allclose(d, big - face.vertices)
+    # and the groups together express the frame exactly
+    assert np.allclose(gen.model.evaluate(np.ones(3)), big)
+
+
+def test_default_beats_paper_on_a_synthetic_performance():
+    perf = synthetic_performance(600, seed=5)
+    tr, te, clean = perf.frames[:400], perf.frames[400:], perf.clean[400:]
+
+    def held_out(settings):
+        model, _ = autogen(tr, perf.faces, settings=settings)
+        fit = fit_sequence(model, te)
+        recon = model.evaluate(fit.weights.astype(np.float64))
+        return model.n_shapes, float(np.median(10 * np.sqrt(((recon - clean) ** 2).sum(axis=2).mean(axis=1))))
+
+    k_def, rms_def = held_out(GenerationSettings())
+    k_pap, rms_pap = held_out(GenerationSettings(policy="paper", tolerance_sse=10.0))
+    assert rms_def <= rms_pap and k_def <= k_pap + 5
+
+
+def test_garbage_frames_do_not_grow_the_model(face):
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"))
+    rng = np.random.default_rng(6)
+    for i in range(5):
+        gen.step(face.vertices + rng.normal(0, 2.0, face.vertices.shape), i)  # 2 cm noise: tracking garbage
+    assert gen.model.n_shapes == 0
+
+
+def test_neutral_estimate_is_robust():
+    perf = synthetic_performance(300, seed=7)
+    neutral, used = estimate_neutral(perf.frames)
+    single = perf.frames[0]
+    err = np.sqrt(((neutral - perf.neutral) ** 2).sum(axis=1).mean())
+    err_single = np.sqrt(((single - perf.neutral) ** 2).sum(axis=1).mean())
+    assert err < 0.5 * err_single and len(used) == 60
+    with pytest.raises(ValueError, match="no finite frame"):
+        estimate_neutral(np.full((3, 468, 3), np.nan))
+
+
+def test_model_round_trip(tmp_path, field_model):
+    path = field_model.save(tmp_path / "m.npz")
+    back = BlendshapeModel.load(path)
+    for key, value in field_model.arrays().items():
+        assert np.array_equal(back.arrays()[key], value), key
+
+
+def test_model_validation(face):
+    ok = {"neutral": face.vertices, "faces": face.faces, "group_weights": np.ones((1, 468)), "group_names": ["f"]}
+    BlendshapeModel(**ok)
+    cases = [
+        ({"neutral": np.zeros((468, 2))}, r"neutral: expected shape \(any, 3\)"),
+        ({"faces": np.array([[0, 1, 999]])}, "faces: expected indices < 468"),
+        ({"group_weights": np.full((1, 468), 2.0)}, "group_weights"),
+        ({"group_names": ["a", "b"]}, "group_names: expected 1"),
+        ({"deltas": np.zeros((2, 468, 3)), "names": ["a"]}, "names: expected 2"),
+        ({"deltas": np.zeros((1, 468, 3)), "names": ["a"], "shape_group": [3]}, "shape_group"),
+        ({"deltas": np.full((1, 468, 3), np.nan), "names": ["a"], "shape_group": [0]}, "deltas: expected finite"),
+    ]
+    for change, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            BlendshapeModel(**{**ok, **change})
+    model = BlendshapeModel(**ok)
+    with pytest.raises(ValueError, match="weights: expected"):
+        model.evaluate(np.zeros(3))
+    with pytest.raises(ValueError, match="vertex_weights"):
+        BoundedSolver(model, vertex_weights=np.zeros(468))
+    with pytest.raises(ValueError, match="policy"):
+        GenerationSettings(policy="greedy")
+    with pytest.raises(ValueError, match="threshold_mm"):
+        GenerationSettings(threshold_mm=0)
+    with pytest.raises(ValueError, match="frames: expected"):
+        fit_sequence(model, np.zeros((3, 10, 3)))
+
+
+def test_model_load_refuses_bad_files(tmp_path, face):
+    np.savez(tmp_path / "future.npz", format_version=99, neutral=face.vertices, faces=face.faces)
+    with pytest.raises(ValueError, match="newer than this facemorph"):
+        BlendshapeModel.load(tmp_path / "future.npz")
+    np.savez(tmp_path / "wrong.npz", neutral=face.vertices, faces=face.faces, deltas=np.zeros((2, 10, 3)),
+             names=np.array(["a", "b"]))
+    with pytest.raises(ValueError, match=r"wrong.npz: deltas"):
+        BlendshapeModel.load(tmp_path / "wrong.npz")
