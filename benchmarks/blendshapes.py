@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     train, test, test_clean = noisy[:split], noisy[split:], clean[split:]
 
     rows = []
-    runs = [("default", GenerationSettings())]
+    runs = [("default", GenerationSettings()), ("default max 30", GenerationSettings(max_shapes=30))]
     runs += [(f"paper sse={tol:g}", GenerationSettings(policy="paper", tolerance_sse=tol)) for tol in (2.0, 10.0, 50.0)]
     models = {}
     for name, settings in runs:
@@ -98,8 +98,7 @@ def main(argv=None) -> int:
                      "closed-lip gap err mm": round(gap, 3), "closed frames": n_closed,
                      "online us/frame": round(1e6 * gen_s / split, 1)})
     neutral_est = models["default"][0].neutral
-    for name in ("default", "paper sse=10"):
-        k = models[name][0].n_shapes
+    for k in sorted({models[name][0].n_shapes for name in ("default", "default max 30", "paper sse=10")}):
         recon = pca_bound(train, test, neutral_est, k)
         e = rms_mm(recon, test_clean)
         gap, n_closed = lip_gap_error_mm(recon, test_clean, neutral_true)

@@ -36,6 +36,10 @@ from .solver import BoundedSolver, FitResult
 log = logging.getLogger(__name__)
 
 POLICIES = ("default", "paper")
+#: Refinement rounds at the end of a take (online rounds are 1 every ``refine_every`` frames).
+FINAL_REFINE_ITERATIONS = 3
+#: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
+REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
 #: Usage (exponential moving average of a shape's weight) below which a shape may be pruned.
 PRUNE_USAGE = 0.01
@@ -59,6 +63,9 @@ class GenerationSettings:
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
     lt: float = 0.0
+    refine_every: int = 300
+    buffer_frames: int = 600
+    seed: int = 0
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -73,6 +80,9 @@ class GenerationSettings:
             raise ValueError(f"max_shapes: expected >= 1, got {self.max_shapes}")
         if not 0 <= self.novelty < 1:
             raise ValueError(f"novelty: expected in [0, 1), got {self.novelty}")
+        if self.refine_every < 0 or self.buffer_frames < 1:
+            raise ValueError(f"refine_every, buffer_frames: expected >= 0 and >= 1, got "
+                             f"{self.refine_every}, {self.buffer_frames}")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -130,6 +140,12 @@ class AutoGenerator:
         self.added_at: list[int] = []
         self.generate = True
         self._counter = model.n_shapes
+        # reservoir of past frames (uniform sample, bounded memory) for refining the shapes
+        self._buffer = np.zeros((self.settings.buffer_frames, model.n_vertices, 3))
+        self._buffered = 0
+        self._seen = 0
+        self._rng = np.random.default_rng(self.settings.seed)
+        self.refinements = 0
 
     # --- shapes -----------------------------------------------------------------------------------
 
@@ -191,14 +207,52 @@ class AutoGenerator:
 
     # --- the loop ---------------------------------------------------------------------------------
 
+    def _remember(self, frame: NDArray[np.float64]) -> None:
+        size = len(self._buffer)
+        self._seen += 1
+        if self._buffered < size:
+            self._buffer[self._buffered] = frame
+            self._buffered += 1
+        else:
+            j = int(self._rng.integers(0, self._seen))
+            if j < size:
+                self._buffer[j] = frame
+
+    def refine(self, iterations: int = 1) -> None:
+        """Re-estimate every shape from the remembered frames: alternate bounded weight fits and
+        per-vertex least squares for the deltas (each vertex's k x k system, batched), with a ridge
+        toward the current shapes where a vertex constrains them weakly."""
+        if self.model.n_shapes == 0 or self._buffered < 2 * self.model.n_shapes:
+            return
+        x = self._buffer[: self._buffered] - self.model.neutral
+        for _ in range(iterations):
+            a = np.stack([self.solver.solve(f + self.model.neutral, prev=np.zeros(self.model.n_shapes))
+                          for f in x])
+            ata = a.T @ a
+            atx = np.einsum("tk,tnc->knc", a, x)
+            wv = self.model.group_weights[self.model.shape_group].T  # (n, k): shape j's weight at vertex v
+            k = self.model.n_shapes
+            ridge = REFINE_RIDGE * np.trace(ata) / k + 1e-12
+            g = wv[:, :, None] * wv[:, None, :] * ata + ridge * np.eye(k)
+            rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge * self.model.deltas.transpose(1, 0, 2)
+            deltas = np.linalg.solve(g, rhs).transpose(1, 0, 2)
+            prev = self.solver.prev
+            self._install(replace_deltas(self.model, deltas))
+            self.solver.prev = prev
+        self.refinements += 1
+
     def step(self, frame: NDArray[np.float64], index: int = -1) -> FitResult:
         """Fit one frame (n, 3) cm; grow the model if the policy says so; return the final fit."""
         res = self.solver.fit(frame)
         s = self.settings
         if self.generate and res.rms_mm <= s.max_plausible_mm:
+            self._remember(frame)
             added = self._grow(frame, res)
             if added:
                 self.added_at.append(index)
+                res = self.solver.fit(frame)
+            if s.policy == "default" and s.refine_every and self._seen % s.refine_every == 0:
+                self.refine()
                 res = self.solver.fit(frame)
         if self.model.n_shapes:
             decay = 1.0 / USAGE_FRAMES
@@ -240,9 +294,25 @@ class AutoGenerator:
             n += 1
         return n
 
+    def finish(self, iterations: int = FINAL_REFINE_ITERATIONS) -> None:
+        """End of a take: refine every shape on the remembered frames (default policy only)."""
+        if self.settings.policy == "default" and self.settings.refine_every:
+            self.refine(iterations)
+
     def run(self, frames: NDArray[np.float64]) -> SequenceFit:
-        """Step through (T, n, 3) frames; NaN frames are gaps."""
-        return _collect(self, frames, grow=True)
+        """Step through (T, n, 3) frames (NaN frames are gaps), then :meth:`finish`.
+
+        The per-frame results are those of the online pass (the model as it was at each frame).
+        """
+        fit = _collect(self, frames, grow=True)
+        self.finish()
+        return fit
+
+
+def replace_deltas(model: BlendshapeModel, deltas: NDArray[np.float64]) -> BlendshapeModel:
+    from dataclasses import replace
+
+    return replace(model, deltas=deltas)
 
 
 def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> SequenceFit:

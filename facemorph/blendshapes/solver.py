@@ -25,9 +25,8 @@ from .model import BlendshapeModel
 
 #: Upper bound on active-set iterations; each one fixes or frees a variable, so 3k is ample.
 MAX_ITER_PER_SHAPE = 3
-#: Armijo sufficient-decrease constant and the smallest backtracking step (standard choices).
-ARMIJO = 1e-4
-MIN_STEP = 1e-12
+#: Block-pivoting rounds allowed without fewer infeasibilities before the single-pivot rule (Judice-Pires: 3).
+BPP_TRIES = 3
 
 
 @dataclass
@@ -91,44 +90,54 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0
                  x0: NDArray[np.float64] | None = None, factors: FactorCache | None = None) -> NDArray[np.float64]:
     """Exact minimiser of ``1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi``, H symmetric positive definite.
 
-    Projected Newton (Bertsekas 1982): variables at a bound whose gradient pushes outward are held;
-    a Newton step on the others is projected onto the box with an Armijo backtrack along the projection
-    arc. Once the binding set is right the full step lands on the exact solution of the free system,
-    so the result is exact (to round-off), and a warm start from the previous frame needs one or two
-    rounds. Many variables can join or leave the bounds in one round. ``factors`` (for this ``h``)
-    reuses Cholesky factors across calls.
+    Block principal pivoting (Judice and Pires 1994) on the KKT conditions: each variable is free, at
+    ``lo`` or at ``hi``; solve the free system, then move *every* infeasible variable (a free one out
+    of the box, a bound one whose multiplier has the wrong sign) to the other side. When that stops
+    reducing the number of infeasibilities, Murty's single-pivot rule takes over, which guarantees
+    termination; the answer is the exact solution of the final free system. Warm-started from the
+    bound pattern of ``x0`` (the previous frame), a coherent sequence needs one or two solves.
+    ``factors`` (for this ``h``) reuses Cholesky factors across calls.
     """
     k = len(c)
     if k == 0:
         return np.zeros(0)
     if factors is None:
         factors = FactorCache(h)
-    x = np.zeros(k) if x0 is None else np.minimum(np.maximum(np.asarray(x0, np.float64), lo), hi)
+    if x0 is None:
+        state = np.zeros(k, np.int8)  # 0 free, -1 at lo, +1 at hi
+    else:
+        x0 = np.asarray(x0, np.float64)
+        state = np.where(x0 <= lo, -1, np.where(x0 >= hi, 1, 0)).astype(np.int8)
     tol = KKT_RTOL * float(np.abs(c).max())  # relative to the problem; 0 when c = 0 (then g = 0 too)
-    hx = h @ x
-    fx = 0.5 * x @ hx - c @ x
+    x = np.empty(k)
+    best, tries = k + 1, BPP_TRIES
     for _ in range(MAX_ITER_PER_SHAPE * k + 10):
-        g = hx - c
-        bind = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
-        free = ~bind
-        gf = g[free]
-        # the projected gradient (g on the free variables) vanishes at the solution
-        if gf.size == 0 or np.abs(gf).max() <= tol:
+        free = state == 0
+        at_lo, at_hi = state < 0, state > 0
+        x[:] = 0.0
+        x[at_lo] = lo
+        x[at_hi] = hi
+        if free.any():
+            # bound variables' pull on the free ones: one matvec with the free entries at zero
+            x[free] = factors.solve(free, c[free] - h[free] @ x)
+        g = h @ x - c
+        infeasible = (free & ((x < lo - tol) | (x > hi + tol))) | (at_lo & (g < -tol)) | (at_hi & (g > tol))
+        n_bad = int(np.count_nonzero(infeasible))
+        if n_bad == 0:
             break
-        d = np.zeros(k)
-        d[free] = -factors.solve(free, gf)
-        alpha = 1.0
-        while True:
-            xn = np.minimum(np.maximum(x + alpha * d, lo), hi)
-            hxn = h @ xn
-            fn = 0.5 * xn @ hxn - c @ xn
-            if fn <= fx + ARMIJO * (g @ (xn - x)) or alpha < MIN_STEP:
-                break
-            alpha *= 0.5
-        if fn >= fx and np.array_equal(xn, x):
-            break
-        x, hx, fx = xn, hxn, fn
-    return x
+        if n_bad < best:
+            best, tries = n_bad, BPP_TRIES
+        else:
+            tries -= 1
+        if tries <= 0:  # Murty's rule: only the last infeasible variable moves
+            only = np.zeros(k, bool)
+            only[np.flatnonzero(infeasible)[-1]] = True
+            infeasible = only
+        moved_free = infeasible & free
+        state[moved_free & (x < lo)] = -1
+        state[moved_free & (x > hi)] = 1
+        state[infeasible & ~free] = 0
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 class BoundedSolver:
