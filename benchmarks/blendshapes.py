@@ -25,12 +25,12 @@ from scipy.optimize import lsq_linear
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import shared_data, table, write_results  # noqa: E402
-from benchmarks.ict import canonical_correspondences, load_ict  # noqa: E402
-from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence  # noqa: E402
-from facemorph.blendshapes.regularise import LIP_CONTACT_CM, inner_lip_pairs  # noqa: E402
-from facemorph.canonical import load_canonical_face  # noqa: E402
-from facemorph.synthetic import sparse_trajectories  # noqa: E402
+from benchmarks.common import shared_data, table, write_results
+from benchmarks.ict import canonical_correspondences, load_ict
+from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
+from facemorph.blendshapes.regularise import LIP_CONTACT_CM, inner_lip_pairs
+from facemorph.canonical import load_canonical_face
+from facemorph.synthetic import sparse_trajectories
 
 NOISE_CM = 0.05
 
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     models = {}
     for name, settings in runs:
         t0 = time.perf_counter()
-        model, fit = autogen(train, faces, settings=settings)
+        model, _fit = autogen(train, faces, settings=settings)
         gen_s = time.perf_counter() - t0
         held = fit_sequence(model, test)
         recon = model.evaluate(held.weights.astype(np.float64))
@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     d, p10 = models["default"], models["paper sse=10"]
     pca_def = next(r for r in rows if r["method"] == f"PCA bound k={d[0].n_shapes}")["held-out RMS median mm"]
     print(f"default / PCA bound at the same k: {d[1] / pca_def:.2f} (target <= 1.25)")
-    print(f"default shapes / paper (sse=10) shapes: {d[0].n_shapes}/{p10[0].n_shapes}, RMS {d[1]:.3f} vs {p10[1]:.3f} mm")
+    print(f"default shapes / paper (sse=10) shapes: {d[0].n_shapes}/{p10[0].n_shapes}, "
+          f"RMS {d[1]:.3f} vs {p10[1]:.3f} mm")
     path = write_results("blendshapes", {"rows": rows, "fit_us_k50": 1e6 * best, "lsq_linear_us_k50": 1e6 * lsq,
                                          "frames": t, "noise_mm_per_coordinate": NOISE_CM * 10})
     print(f"wrote {path}")

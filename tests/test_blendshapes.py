@@ -114,7 +114,7 @@ def test_unseen_expression_adds_a_shape_seen_one_adds_none(face):
 
 
 def test_group_shape_moves_nothing_outside_its_weights(face):
-    names, weights = preset_groups("three")
+    _names, weights = preset_groups("three")
     gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"), GenerationSettings(threshold_mm=0.5))
     fields = expression_fields()
     gen.step(face.vertices + fields["jaw_open"] + fields["brow_raise"], 0)

@@ -150,8 +150,8 @@ class AutoGenerator:
     # --- shapes -----------------------------------------------------------------------------------
 
     def _install(self, model: BlendshapeModel) -> None:
-        grew = model.n_shapes > self.model.n_shapes and model.deltas[: self.model.n_shapes].shape == self.model.deltas.shape
-        if grew and np.array_equal(model.deltas[: self.model.n_shapes], self.model.deltas):
+        k = self.model.n_shapes
+        if model.n_shapes > k and np.array_equal(model.deltas[:k], self.model.deltas):
             self.solver.add_shape(model)
         else:
             prev = self.solver.prev

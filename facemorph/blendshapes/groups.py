@@ -128,7 +128,8 @@ def load_groups_toml(path: str | Path, vertices: NDArray[np.float64], faces: NDA
             raise ValueError(f"{path}: group {name!r}: 'vertices' must be a non-empty list of integers")
         arr = np.asarray(idx, np.int64)
         if arr.min() < 0 or arr.max() >= n:
-            raise ValueError(f"{path}: group {name!r}: vertex indices must be in [0, {n}), got {arr.min()}..{arr.max()}")
+            raise ValueError(f"{path}: group {name!r}: vertex indices must be in [0, {n}), "
+                             f"got {arr.min()}..{arr.max()}")
         names.append(str(name))
         cores.append(np.unique(arr))
     try:

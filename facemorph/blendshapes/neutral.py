@@ -26,5 +26,5 @@ def estimate_neutral(frames: NDArray[np.float64], candidates: slice | None = Non
     sub = frames[idx]
     med = np.median(sub, axis=0)
     dist = np.sqrt(((sub - med) ** 2).sum(axis=2).mean(axis=1))
-    keep = idx[np.argsort(dist, kind="stable")[: max(1, int(round(fraction * len(idx))))]]
+    keep = idx[np.argsort(dist, kind="stable")[: max(1, round(fraction * len(idx)))]]
     return frames[np.sort(keep)].mean(axis=0), np.sort(keep)

@@ -113,7 +113,8 @@ def apply_lip_contact(delta: NDArray[np.float64], raw: NDArray[np.float64], fram
         return np.array(delta, np.float64)
     out = np.array(delta, np.float64)
     up, lo = pairs[:, 0], pairs[:, 1]
-    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) <= np.linalg.norm(neutral[up] - neutral[lo], axis=1) + contact_cm
+    rest = np.linalg.norm(neutral[up] - neutral[lo], axis=1)
+    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) <= rest + contact_cm
     if not closed.any():
         return out
     up, lo = up[closed], lo[closed]
