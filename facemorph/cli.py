@@ -179,9 +179,11 @@ def cmd_autogen(args: argparse.Namespace) -> int:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     from .blendshapes import BlendshapeModel, fit_sequence
-    from .files import save_npz
+    from .files import load_npz, save_npz
     from .sequence import load_sequence
 
+    if "session_format" in load_npz(args.model):
+        return _fit_session(args)
     model = BlendshapeModel.load(args.model)
     seq = load_sequence(args.sequence, allow_gaps=args.gaps)
     if seq.frames.shape[1] != model.n_vertices:
@@ -193,6 +195,119 @@ def cmd_fit(args: argparse.Namespace) -> int:
     summary = fit.summary()
     _emit(args, summary, f"{summary['frames']} frames fitted with {summary['blendshapes']} shapes, "
           f"RMS median {summary['rms_mm_median']} mm -> {args.output}")
+    return 0
+
+
+def _capture_settings(args: argparse.Namespace):
+    from .capture import CaptureSettings
+
+    return CaptureSettings(
+        threshold_mm=args.threshold, tolerance_sse=args.tolerance_sse, policy=args.policy, groups=args.groups,
+        max_shapes=args.max_shapes, neutral=str(args.neutral), filter=not args.no_filter,
+        min_cutoff=args.filter_min_cutoff, beta=args.filter_beta, fov_deg=args.fov,
+        keep_landmarks=args.keep_landmarks, live=args.live, autosave_s=args.autosave, threads=args.threads,
+        orientation=args.orientation, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames)
+
+
+class _StopOnSignal:
+    """SIGINT/SIGTERM set the event: the capture finishes its frame, saves and returns."""
+
+    def __init__(self) -> None:
+        import signal
+        import threading
+
+        self.event = threading.Event()
+        self._old = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        log.warning("stopping: finishing the current frame and saving")
+        self.event.set()
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _session_path(path: str) -> Path:
+    p = Path(path)
+    if p.suffix != ".npz":
+        raise UserError(f"{path}: a session is one .npz file; give a name ending in .npz")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def run_capture(input_spec: str, output: Path, settings, resume: bool = False, freeze: bool = False) -> dict[str, Any]:
+    from .capture import capture
+
+    bar = _progress(None, "capture")
+    stopper = _StopOnSignal()
+
+    def on_frame(cap, item) -> None:
+        bar.update(1)
+        if bar.n % 15 == 0:
+            bar.set_postfix(shapes=cap.generator.model.n_shapes if cap.generator else 0, refresh=False)
+
+    try:
+        session = capture(input_spec, output, settings, resume=resume, stop=stopper.event, on_frame=on_frame,
+                          freeze=freeze)
+    finally:
+        bar.close()
+        stopper.restore()
+    stats = session.provenance.get("stats", {})
+    summary = session.summary()
+    summary.update({"fps": stats.get("fps"), "fps_by_stage": stats.get("fps_by_stage"),
+                    "dropped": stats.get("dropped", 0), "interrupted": bool(stats.get("interrupted")),
+                    "output": str(output)})
+    return summary
+
+
+def _fit_session(args: argparse.Namespace) -> int:
+    """``facemorph fit SESSION INPUT -o OUT.npz``: capture a new clip with the session's model frozen."""
+    from .session import Session
+
+    base = Session.load(args.model)
+    output = _session_path(args.output)
+    settings = _capture_settings(args)
+    settings.neutral = str(args.model)
+    settings.max_shapes = base.model.n_shapes
+    from .capture import Capture, capture  # noqa: F401  (frozen model through a resumed, non-growing take)
+
+    frozen = Session(model=base.model, timestamps=np.zeros(0), found=np.zeros(0, bool),
+                     weights=np.zeros((0, base.model.n_shapes), np.float32), pose=np.zeros((0, 4, 4)),
+                     rms_mm=np.zeros(0), max_mm=np.zeros(0), sse_cm2=np.zeros(0),
+                     group_rms_mm=np.zeros((0, len(base.model.group_weights))), settings=base.settings)
+    frozen.save(output)
+    settings.refit = False
+    summary = run_capture(args.sequence, output, settings, resume=True, freeze=True)
+    _emit(args, summary, f"{summary['frames']} frames fitted with the {summary['blendshapes']} shapes of "
+          f"{args.model}, RMS median {summary['rms_mm_median']} mm -> {output}")
+    return 0
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    output = _session_path(args.output)
+    if output.exists() and not args.resume and not args.force:
+        raise UserError(f"{output} exists; pass --resume to continue it or --force to replace it")
+    summary = run_capture(args.input, output, _capture_settings(args), resume=args.resume)
+    _emit(args, summary, f"{summary['frames']} frames, {summary['faces_found']} with a face, "
+          f"{summary['blendshapes']} blendshapes, RMS median {summary['rms_mm_median']} mm, "
+          f"{summary['fps']} frames/s, {summary['dropped']} dropped -> {output}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .session import Session
+
+    session = Session.load(args.session)
+    if args.json:
+        print(json.dumps({**session.summary(), "provenance": session.provenance, "settings": session.settings},
+                         sort_keys=True, default=str))
+    else:
+        print(session.info())
     return 0
 
 
@@ -221,6 +336,18 @@ def _add_generation_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-shapes", type=int, default=d.max_shapes)
     p.add_argument("--source", choices=SOURCES, default=d.source, help="new shapes from the residual or full delta")
     p.add_argument("--smoothing", type=float, default=d.smoothing, help="Laplacian smoothing, cm^2 (0: off)")
+
+
+def _add_capture_args(p: argparse.ArgumentParser) -> None:
+    from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ
+
+    p.add_argument("--neutral", default="auto", help="auto, a frame index, or a file with a neutral (npz)")
+    p.add_argument("--no-filter", action="store_true", help="no temporal (One-Euro) filtering")
+    p.add_argument("--filter-min-cutoff", type=float, default=DEFAULT_MIN_CUTOFF_HZ, help="One-Euro min cut-off, Hz")
+    p.add_argument("--filter-beta", type=float, default=DEFAULT_BETA, help="One-Euro speed coefficient")
+    p.add_argument("--keep-landmarks", action="store_true", help="store image and metric landmarks per frame")
+    p.add_argument("--live", action="store_true", help="webcam semantics: real-time arrival, drop when behind")
+    p.add_argument("--autosave", type=float, default=30.0, help="autosave interval, seconds")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -255,13 +382,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_autogen)
 
-    p = sub.add_parser("fit", help="fit a mesh sequence with a frozen model")
-    p.add_argument("model", help="MODEL.npz")
-    p.add_argument("sequence", help="SEQ.npz")
-    p.add_argument("-o", "--output", required=True, help="WEIGHTS.npz: weights (T,k), rms_mm (T,)")
+    p = sub.add_parser("fit", help="fit with a frozen model: MODEL.npz SEQ.npz, or SESSION.npz INPUT")
+    p.add_argument("model", help="MODEL.npz, or a SESSION.npz")
+    p.add_argument("sequence", help="SEQ.npz (with a model), or a clip/folder/image/cam:N (with a session)")
+    p.add_argument("-o", "--output", required=True, help="WEIGHTS.npz (weights (T,k), rms_mm (T,)), or a new SESSION.npz")
     p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
     p.add_argument("--json", action="store_true")
+    _add_generation_args(p)
+    _add_capture_args(p)
+    _add_source_args(p)
     p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("capture", help="the main job: a clip or webcam -> a blendshape session")
+    p.add_argument("input", help="video file, image folder, image, cam:N or sample:astronaut")
+    p.add_argument("-o", "--output", required=True, help="SESSION.npz")
+    p.add_argument("--resume", action="store_true", help="continue the session at -o")
+    p.add_argument("--force", action="store_true", help="replace an existing session")
+    p.add_argument("--json", action="store_true")
+    _add_generation_args(p)
+    _add_capture_args(p)
+    _add_source_args(p)
+    p.set_defaults(func=cmd_capture)
+
+    p = sub.add_parser("info", help="a readable summary of a session")
+    p.add_argument("session")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("demo", help="run the main job on an embedded default")
     p.add_argument("-o", "--output", default="facemorph-demo", help="output folder")

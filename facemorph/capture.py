@@ -1,0 +1,508 @@
+"""The main job: video of a face -> a personalised blendshape model and its animation.
+
+Per frame: landmarks (onnxruntime) -> metric geometry and head pose -> One-Euro filtering ->
+neutral calibration -> bounded fit, growing the model by the chosen policy. Decoding and landmark
+inference run on a worker thread beside geometry and fitting on the caller's thread, so both cores
+work. With ``live=True`` frames arrive at the source's real rate and a slow stage never blocks the
+source: a frame that arrives while the landmark stage is busy replaces the waiting one, and the
+drops are counted.
+
+``capture("clip.mp4", threshold_mm=1.0)`` is the one-call Python API; ``facemorph capture`` is a thin
+layer over it.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import queue
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
+from .blendshapes.generation import AutoGenerator, GenerationSettings, initial_model
+from .blendshapes.model import BlendshapeModel
+from .blendshapes.neutral import estimate_neutral
+from .canonical import NUM_VERTICES, load_canonical_face
+from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, OneEuroFilter
+from .geometry import DEFAULT_VERTICAL_FOV_DEG, FaceGeometry
+from .session import Session
+from .sources import Frame, FrameSource, open_source
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CaptureSettings:
+    """Everything that shapes a capture (stored in the session).
+
+    Units: ``threshold_mm`` mm RMS; ``tolerance_sse`` cm^2; ``neutral_seconds``, ``autosave_s`` s;
+    ``fov_deg`` degrees; filter cut-offs Hz.
+    """
+
+    threshold_mm: float = 1.0
+    tolerance_sse: float | None = None
+    policy: str = "default"
+    groups: str = "three"
+    max_shapes: int = 60
+    neutral: str = "auto"
+    neutral_seconds: float = 2.0
+    filter: bool = True
+    min_cutoff: float = DEFAULT_MIN_CUTOFF_HZ
+    beta: float = DEFAULT_BETA
+    fov_deg: float = DEFAULT_VERTICAL_FOV_DEG
+    keep_landmarks: bool = False
+    live: bool = False
+    autosave_s: float = 30.0
+    threads: int = 1
+    orientation: str = "none"
+    rotate: int = 0
+    mirror: bool = False
+    max_frames: int | None = None
+    refit: bool = True
+
+    def generation(self) -> GenerationSettings:
+        return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
+                                  groups=self.groups, max_shapes=self.max_shapes)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class CaptureStats:
+    """Timing per stage (seconds), counts, and the rates derived from them."""
+
+    frames: int = 0
+    faces: int = 0
+    dropped: int = 0
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(("decode", "landmarks", "geometry", "fit"), 0.0))
+    wall: float = 0.0
+
+    def fps_by_stage(self) -> dict[str, float]:
+        return {k: round(self.frames / v, 1) if v > 0 else None for k, v in self.seconds.items()}
+
+
+@dataclass
+class _Item:
+    frame: Frame
+    landmarks: NDArray[np.float32]
+    decode_s: float
+    landmarks_s: float
+
+
+class _FrameStore:
+    """Metric landmarks of every frame, spilled to a temporary file: bounded memory on long takes."""
+
+    def __init__(self, folder: Path | None = None) -> None:
+        self._file = tempfile.TemporaryFile(dir=folder, prefix="facemorph-frames-")
+        self.count = 0
+
+    def append(self, metric: NDArray[np.float64]) -> None:
+        self._file.write(np.asarray(metric, np.float32).tobytes())
+        self.count += 1
+
+    def read(self) -> NDArray[np.float32]:
+        self._file.flush()
+        self._file.seek(0)
+        data = np.frombuffer(self._file.read(), np.float32)
+        self._file.seek(0, 2)
+        return data.reshape(self.count, NUM_VERTICES, 3)
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _producer(source: FrameSource, tracker, out: queue.Queue, stop: threading.Event, stats: CaptureStats,
+              live: bool, skip: int) -> None:
+    """Decode and run the landmark stage; in live mode keep only the newest waiting frame."""
+    try:
+        it = iter(source)
+        pending: list[Frame] = []
+        lock = threading.Lock()
+        done = threading.Event()
+        t_decode = [0.0]
+
+        def reader() -> None:
+            # live: read at the source's real rate into a one-frame slot
+            t0 = time.monotonic()
+            first_ts = None
+            try:
+                for fr in it:
+                    if stop.is_set():
+                        break
+                    if not source.live:
+                        first_ts = fr.timestamp if first_ts is None else first_ts
+                        delay = (fr.timestamp - first_ts) - (time.monotonic() - t0)
+                        if delay > 0:
+                            time.sleep(delay)
+                    with lock:
+                        if pending:
+                            stats.dropped += 1
+                            pending[:] = [fr]
+                        else:
+                            pending.append(fr)
+            finally:
+                done.set()
+
+        if live:
+            threading.Thread(target=reader, name="facemorph-source", daemon=True).start()
+        index = 0
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            if live:
+                while True:
+                    with lock:
+                        fr = pending.pop() if pending else None
+                    if fr is not None or done.is_set():
+                        break
+                    time.sleep(0.001)
+                if fr is None:
+                    with lock:
+                        fr = pending.pop() if pending else None
+                    if fr is None:
+                        break
+            else:
+                fr = next(it, None)
+                if fr is None:
+                    break
+            t1 = time.perf_counter()
+            t_decode[0] += t1 - t0
+            if fr.index < skip:
+                continue
+            result = tracker(fr.image, fr.timestamp)
+            t2 = time.perf_counter()
+            out.put(_Item(fr, result.landmarks, t1 - t0, t2 - t1))
+            index += 1
+        out.put(None)
+    except BaseException as exc:  # handed to the consumer, which re-raises it
+        out.put(exc)
+
+
+class Capture:
+    """One capture: holds the tracker, geometry, filter and generator, and the growing session arrays.
+
+    Use :func:`capture` for the one-call form.
+    """
+
+    def __init__(self, settings: CaptureSettings, input_name: str = "", resume: Session | None = None) -> None:
+        from .landmarks import FaceTracker
+
+        self.settings = settings
+        self.input_name = input_name
+        self.tracker = FaceTracker(orientation=settings.orientation, threads=settings.threads)
+        self.filter = OneEuroFilter(settings.min_cutoff, settings.beta, enabled=settings.filter)
+        self.stats = CaptureStats()
+        self.geometry: FaceGeometry | None = None
+        self.generator: AutoGenerator | None = None
+        self.neutral_frames = np.zeros(0, np.int64)
+        self._pending: list[tuple[int, NDArray[np.float32], float]] = []  # (row, image landmarks, t) before neutral
+        self._rows: dict[str, list] = {k: [] for k in ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm",
+                                                       "sse_cm2", "group_rms_mm")}
+        self._landmarks: list[NDArray[np.float32]] = []
+        self._metric_rows: list[int] = []
+        self._store: _FrameStore | None = None
+        self._neutral_fixed: NDArray[np.float64] | None = None
+        self.image_size = (0, 0)
+        self.offset_t = 0.0
+        if resume is not None:
+            self._resume(resume)
+        elif settings.neutral not in ("auto",) and not settings.neutral.lstrip("-").isdigit():
+            self._neutral_fixed = load_neutral(settings.neutral)
+
+    # --- set-up -----------------------------------------------------------------------------------
+
+    def _resume(self, s: Session) -> None:
+        self._neutral_fixed = s.model.neutral
+        for k in self._rows:
+            self._rows[k] = list(getattr(s, k))
+        self.image_size = s.image_size
+        self.neutral_frames = s.neutral_frames
+        self.offset_t = float(s.timestamps[-1]) + 1e-3 if s.n_frames else 0.0
+        self._start_generator(s.model)
+        self.generator.added_at = [int(i) for i in s.added_at]
+        if s.landmarks is not None:
+            self._landmarks = list(s.landmarks)
+
+    def _start_generator(self, model: BlendshapeModel) -> None:
+        self.generator = AutoGenerator(model, self.settings.generation())
+        w, h = self.image_size
+        if w and h:
+            self.geometry = FaceGeometry(w, h, self.settings.fov_deg, reference=model.neutral)
+
+    # --- per frame --------------------------------------------------------------------------------
+
+    def _record(self, t: float, found: bool, res=None, pose=None) -> int:
+        k = self.generator.model.n_shapes if self.generator else 0
+        g = len(self.generator.model.group_weights) if self.generator else 1
+        r = self._rows
+        r["timestamps"].append(t)
+        r["found"].append(found)
+        r["weights"].append(res.weights.astype(np.float32) if res is not None else np.full(k, np.nan, np.float32))
+        r["pose"].append(pose if pose is not None else np.full((4, 4), np.nan))
+        for key, attr in (("rms_mm", "rms_mm"), ("max_mm", "max_mm"), ("sse_cm2", "sse_cm2")):
+            r[key].append(getattr(res, attr) if res is not None else np.nan)
+        r["group_rms_mm"].append(res.group_rms_mm if res is not None else np.full(g, np.nan))
+        return len(r["timestamps"]) - 1
+
+    def _geometry_for(self, width: int, height: int, reference=None) -> FaceGeometry:
+        return FaceGeometry(width, height, self.settings.fov_deg, reference=reference)
+
+    def process(self, item: _Item) -> None:
+        """Geometry, filter, calibration and fit for one frame from the landmark stage."""
+        fr = item.frame
+        st = self.stats
+        st.frames += 1
+        st.seconds["decode"] += item.decode_s
+        st.seconds["landmarks"] += item.landmarks_s
+        t = fr.timestamp + self.offset_t
+        h, w = fr.image.shape[:2]
+        if self.image_size == (0, 0) or self.geometry is None:
+            self.image_size = (w, h)
+            ref = self.generator.model.neutral if self.generator else None
+            self.geometry = self._geometry_for(w, h, ref)
+        if self.settings.keep_landmarks:
+            self._landmarks.append(item.landmarks)
+        found = bool(np.isfinite(item.landmarks[0, 0]))
+        t0 = time.perf_counter()
+        if not found:
+            self.filter.reset()
+            self._record(t, False)
+            return
+        st.faces += 1
+        geom = self.geometry.solve_sequence(item.landmarks[None])
+        metric = self.filter.filter(geom.metric[0], t)
+        t1 = time.perf_counter()
+        st.seconds["geometry"] += t1 - t0
+        if self.generator is None:
+            row = self._record(t, True)
+            self._pending.append((row, item.landmarks, t))
+            if self._calibration_ready():
+                self._calibrate()
+        else:
+            self._fit(metric, geom.pose[0], t)
+        st.seconds["fit"] += time.perf_counter() - t1
+
+    def _fit(self, metric: NDArray[np.float64], pose: NDArray[np.float64], t: float, row: int | None = None) -> None:
+        gen = self.generator
+        index = len(self._rows["timestamps"]) if row is None else row
+        res = gen.step(metric, index)
+        if row is None:
+            row = self._record(t, True, res, pose)
+        else:
+            self._rows["weights"][row] = res.weights.astype(np.float32)
+            self._rows["pose"][row] = pose
+            for key in ("rms_mm", "max_mm", "sse_cm2", "group_rms_mm"):
+                self._rows[key][row] = getattr(res, key)
+        if self.settings.refit:
+            if self._store is None:
+                self._store = _FrameStore()
+            self._store.append(metric)
+            self._metric_rows.append(row)
+
+    def _calibration_ready(self) -> bool:
+        if self._neutral_fixed is not None:
+            return True
+        spec = self.settings.neutral
+        if spec.lstrip("-").isdigit():
+            return len(self._rows["timestamps"]) > int(spec)
+        span = self._pending[-1][2] - self._pending[0][2]
+        return span >= self.settings.neutral_seconds
+
+    def _calibrate(self) -> None:
+        """Set the neutral from the buffered frames, then fit them all."""
+        if not self._pending:
+            return
+        w, h = self.image_size
+        lm = np.stack([p[1] for p in self._pending]).astype(np.float64)
+        canon = self._geometry_for(w, h).solve_sequence(lm)
+        if self._neutral_fixed is not None:
+            neutral, used = self._neutral_fixed, np.zeros(0, np.int64)
+        elif self.settings.neutral.lstrip("-").isdigit():
+            want = int(self.settings.neutral)
+            rows = [p[0] for p in self._pending]
+            j = int(np.argmin(np.abs(np.array(rows) - want)))
+            neutral, used = canon.metric[j], np.array([rows[j]])
+            if rows[j] != want:
+                log.warning("frame %d has no face; using frame %d as the neutral", want, rows[j])
+        else:
+            neutral, used_local = estimate_neutral(canon.metric)
+            used = np.array([self._pending[i][0] for i in used_local], np.int64)
+        self.neutral_frames = used
+        log.info("neutral set from %d frame(s)", max(len(used), 1))
+        model = initial_model(np.asarray(neutral, np.float64), load_canonical_face().faces, self.settings.groups)
+        self._start_generator(model)
+        # refine the geometry against the user's own neutral, and fit the buffered frames
+        geom = self.geometry.solve_sequence(lm)
+        self.filter.reset()
+        for (row, _, t), metric, pose in zip(self._pending, geom.metric, geom.pose, strict=True):
+            self._fit(self.filter.filter(metric, t), pose, t, row)
+        self._pending.clear()
+
+    # --- the end ----------------------------------------------------------------------------------
+
+    def finish(self) -> None:
+        """Calibrate with what there is (a short take), refine the shapes, refit every frame."""
+        if self.generator is None and self._pending:
+            self._calibrate()
+        if self.generator is None:
+            return
+        self.generator.finish()
+        if self.settings.refit and self._store is not None and self._store.count:
+            solver = self.generator.solver
+            solver.reset()
+            metric = self._store.read()
+            for row, m in zip(self._metric_rows, metric, strict=True):
+                res = solver.fit(m.astype(np.float64))
+                self._rows["weights"][row] = res.weights.astype(np.float32)
+                for key in ("rms_mm", "max_mm", "sse_cm2", "group_rms_mm"):
+                    self._rows[key][row] = getattr(res, key)
+
+    def session(self) -> Session:
+        """The session as it stands (used for autosaves and at the end)."""
+        if self.generator is not None:
+            model = self.generator.model
+        else:
+            face = load_canonical_face()
+            model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, NUM_VERTICES)),
+                                    group_names=["face"])
+        k, g = model.n_shapes, len(model.group_weights)
+        r = self._rows
+        t = len(r["timestamps"])
+        weights = np.full((t, k), np.nan, np.float32)
+        for i, (wrow, found) in enumerate(zip(r["weights"], r["found"], strict=True)):
+            if found and len(wrow) and np.isfinite(wrow).all():
+                weights[i] = 0.0
+                weights[i, : min(k, len(wrow))] = wrow[:k]
+        grp = np.full((t, g), np.nan)
+        for i, row in enumerate(r["group_rms_mm"]):
+            row = np.asarray(row)
+            if row.shape == (g,):
+                grp[i] = row
+        provenance = {"input": self.input_name, "facemorph_version": __version__,
+                      "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                      "models": _model_hashes(), "dropped_frames": self.stats.dropped}
+        return Session(
+            model=model, timestamps=np.asarray(r["timestamps"], np.float64), found=np.asarray(r["found"], bool),
+            weights=weights, pose=np.asarray(r["pose"], np.float64).reshape(t, 4, 4),
+            rms_mm=np.asarray(r["rms_mm"], np.float64), max_mm=np.asarray(r["max_mm"], np.float64),
+            sse_cm2=np.asarray(r["sse_cm2"], np.float64), group_rms_mm=grp,
+            added_at=np.asarray(self.generator.added_at if self.generator else [], np.int64),
+            neutral_frames=np.asarray(self.neutral_frames, np.int64), settings=self.settings.as_dict(),
+            provenance=provenance, image_size=self.image_size,
+            landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_VERTICES, 3)
+            if self.settings.keep_landmarks and len(self._landmarks) == t else None)
+
+    def close(self) -> None:
+        if self._store is not None:
+            self._store.close()
+
+
+def _model_hashes() -> dict[str, str]:
+    from .models import MODELS
+
+    return {name: spec.onnx_sha256 for name, spec in MODELS.items()}
+
+
+def load_neutral(spec: str) -> NDArray[np.float64]:
+    """A neutral (468, 3) cm from a file: an npz with ``neutral``, a model or a session."""
+    from .files import load_npz
+
+    data = load_npz(spec)
+    for key in ("neutral", "model.neutral"):
+        if key in data:
+            v = np.asarray(data[key], np.float64)
+            if v.shape != (NUM_VERTICES, 3) or not np.isfinite(v).all():
+                raise ValueError(f"{spec}: {key}: expected ({NUM_VERTICES}, 3) finite cm, got {v.shape}")
+            return v
+    raise ValueError(f"{spec}: no 'neutral' array (expected a neutral, model or session npz)")
+
+
+def capture(input: str | Path | FrameSource, output: str | Path | None = None, settings: CaptureSettings | None = None,
+            resume: bool = False, stop: threading.Event | None = None,
+            on_frame: Callable[[Capture, _Item], None] | None = None, freeze: bool = False,
+            **overrides: Any) -> Session:
+    """Run the main job on a clip, image folder, image or webcam and return the session.
+
+    Parameters
+    ----------
+    input
+        ``cam:N``, a video file, an image folder, an image, or an open :class:`FrameSource`.
+    output
+        Session path: autosaved every ``settings.autosave_s`` and written at the end (atomically).
+    settings
+        :class:`CaptureSettings`; keyword ``overrides`` replace single fields
+        (``capture("clip.mp4", threshold_mm=1.0)``).
+    resume
+        Continue the session at ``output``: its model keeps growing and new frames are appended.
+    stop
+        Set it (e.g. from a signal handler) to finish the current frame, save and return.
+    freeze
+        Fit only: the model (from ``resume``) does not grow or change.
+    on_frame
+        Called after each processed frame (progress bars, the studio app).
+    """
+    settings = settings or CaptureSettings()
+    for key, value in overrides.items():
+        if not hasattr(settings, key):
+            raise ValueError(f"{key}: not a capture setting")
+        setattr(settings, key, value)
+    stop = stop or threading.Event()
+    halt = threading.Event()  # ours: tells the producer to end, without touching the caller's ``stop``
+    previous = Session.load(output) if resume and output is not None and Path(output).exists() else None
+    source = input if isinstance(input, FrameSource) else open_source(
+        input, rotate=settings.rotate, mirror=settings.mirror, max_frames=settings.max_frames)
+    cap = Capture(settings, str(getattr(source, "name", input)), previous)
+    if freeze and cap.generator is not None:
+        cap.generator.generate = False
+        cap.generator.settings.refine_every = 0
+    skip = previous.n_frames if previous is not None and not source.live else 0
+    q: queue.Queue = queue.Queue(maxsize=8)
+    worker = threading.Thread(target=_producer, args=(source, cap.tracker, q, halt, cap.stats,
+                                                      settings.live or source.live, skip),
+                              name="facemorph-landmarks", daemon=True)
+    t_start = time.perf_counter()
+    last_save = time.monotonic()
+    worker.start()
+    try:
+        while True:
+            item = q.get()
+            if item is None:
+                break
+            if isinstance(item, BaseException):
+                raise item
+            cap.process(item)
+            if on_frame is not None:
+                on_frame(cap, item)
+            if output is not None and time.monotonic() - last_save > settings.autosave_s:
+                cap.session().save(output)
+                last_save = time.monotonic()
+            if stop.is_set():
+                break
+    finally:
+        halt.set()
+        # drain so the producer can exit
+        while worker.is_alive():
+            try:
+                q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        cap.stats.wall = time.perf_counter() - t_start
+    cap.finish()
+    session = cap.session()
+    session.provenance["stats"] = {"fps": round(cap.stats.frames / cap.stats.wall, 1) if cap.stats.wall else None,
+                                   "fps_by_stage": cap.stats.fps_by_stage(), "dropped": cap.stats.dropped,
+                                   "interrupted": stop.is_set()}
+    cap.close()
+    if output is not None:
+        session.save(output)
+    capture.last_stats = cap.stats  # type: ignore[attr-defined]
+    return session

@@ -1,0 +1,166 @@
+"""Capture sessions: the model plus its performance, in one versioned file.
+
+A session is one ``.npz`` file (written atomically: a temp file in the same folder, then a rename;
+read with ``allow_pickle=False``). Keys:
+
+=====================  ==========================  ==============================================
+key                    shape, dtype                meaning
+=====================  ==========================  ==============================================
+``session_format``     () int64                    layout version (this is version 1)
+``model.*``            see BlendshapeModel.arrays  neutral, deltas, names, faces, group_weights, ...
+``timestamps``         (T,) float64                seconds
+``found``              (T,) bool                   a face was found and fitted
+``weights``            (T, k) float32              in [0, 1]; NaN rows where no face
+``pose``               (T, 4, 4) float64           face frame -> camera frame, cm; NaN where no face
+``rms_mm``, ``max_mm``  (T,) float64               fit error per frame, mm; NaN where no face
+``sse_cm2``            (T,) float64                the paper's sum of squared errors, cm^2
+``group_rms_mm``       (T, g) float64              per vertex group, mm
+``added_at``           (s,) int64                  frames at which shapes were added
+``neutral_frames``     (q,) int64                  frames averaged into the neutral
+``settings``           () str                      JSON: capture and generation settings
+``provenance``         () str                      JSON: input, facemorph version, model hashes, date
+``image_size``         (2,) int64                  width, height in pixels
+``landmarks``          (T, 468, 3) float32         optional (--keep-landmarks): image pixels
+``metric``             (T, 468, 3) float32         optional (--keep-landmarks): cm, face frame
+=====================  ==========================  ==============================================
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .blendshapes.model import BlendshapeModel
+from .files import load_npz, save_npz
+
+SESSION_FORMAT_VERSION = 1
+PER_FRAME = ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm", "sse_cm2", "group_rms_mm")
+
+
+@dataclass
+class Session:
+    """A model and its performance (see the module doc for every field's shape and units)."""
+
+    model: BlendshapeModel
+    timestamps: NDArray[np.float64]
+    found: NDArray[np.bool_]
+    weights: NDArray[np.float32]
+    pose: NDArray[np.float64]
+    rms_mm: NDArray[np.float64]
+    max_mm: NDArray[np.float64]
+    sse_cm2: NDArray[np.float64]
+    group_rms_mm: NDArray[np.float64]
+    added_at: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    neutral_frames: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    settings: dict[str, Any] = field(default_factory=dict)
+    provenance: dict[str, Any] = field(default_factory=dict)
+    image_size: tuple[int, int] = (0, 0)
+    landmarks: NDArray[np.float32] | None = None
+    metric: NDArray[np.float32] | None = None
+
+    def __post_init__(self) -> None:
+        t = len(self.timestamps)
+        k, g = self.model.n_shapes, len(self.model.group_weights)
+        want = {"timestamps": (t,), "found": (t,), "weights": (t, k), "pose": (t, 4, 4), "rms_mm": (t,),
+                "max_mm": (t,), "sse_cm2": (t,), "group_rms_mm": (t, g)}
+        for name, shape in want.items():
+            value = np.asarray(getattr(self, name))
+            if value.shape != shape:
+                raise ValueError(f"{name}: expected shape {shape} for {t} frames, {k} shapes, {g} groups; "
+                                 f"got {value.shape}")
+        for name in ("landmarks", "metric"):
+            value = getattr(self, name)
+            if value is not None and np.asarray(value).shape != (t, self.model.n_vertices, 3):
+                raise ValueError(f"{name}: expected shape ({t}, {self.model.n_vertices}, 3), got {np.shape(value)}")
+        w = np.asarray(self.weights)
+        ok = np.isfinite(w)
+        if ok.any() and (w[ok].min() < 0 or w[ok].max() > 1):
+            raise ValueError("weights: expected values in [0, 1]")
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.timestamps)
+
+    def summary(self) -> dict[str, Any]:
+        ok = self.found & np.isfinite(self.rms_mm)
+        rms = self.rms_mm[ok]
+        return {"frames": self.n_frames, "faces_found": int(self.found.sum()), "blendshapes": self.model.n_shapes,
+                "rms_mm_median": round(float(np.median(rms)), 4) if rms.size else None,
+                "rms_mm_p95": round(float(np.quantile(rms, 0.95)), 4) if rms.size else None}
+
+    def arrays(self) -> dict[str, NDArray]:
+        out: dict[str, NDArray] = {"session_format": np.int64(SESSION_FORMAT_VERSION)}
+        out.update({f"model.{k}": v for k, v in self.model.arrays().items()})
+        for name in PER_FRAME:
+            out[name] = np.asarray(getattr(self, name))
+        out["added_at"] = np.asarray(self.added_at, np.int64)
+        out["neutral_frames"] = np.asarray(self.neutral_frames, np.int64)
+        out["settings"] = np.array(json.dumps(self.settings, sort_keys=True))
+        out["provenance"] = np.array(json.dumps(self.provenance, sort_keys=True))
+        out["image_size"] = np.asarray(self.image_size, np.int64)
+        if self.landmarks is not None:
+            out["landmarks"] = np.asarray(self.landmarks, np.float32)
+        if self.metric is not None:
+            out["metric"] = np.asarray(self.metric, np.float32)
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically; an existing file stays intact if writing fails."""
+        return save_npz(path, self.arrays())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Session:
+        """Read a session; ``ValueError`` naming the file for corrupt, foreign or future files."""
+        data = load_npz(path)
+        if "session_format" not in data:
+            raise ValueError(f"{path}: not a facemorph session (no 'session_format')")
+        version = int(data["session_format"])
+        if version > SESSION_FORMAT_VERSION:
+            raise ValueError(f"{path}: session format {version} is newer than this facemorph reads "
+                             f"({SESSION_FORMAT_VERSION}); upgrade facemorph")
+        if version < 1:
+            raise ValueError(f"{path}: session format {version} is unknown")
+        missing = [k for k in (*PER_FRAME, "model.neutral", "model.faces") if k not in data]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing}")
+        model = BlendshapeModel.from_arrays({k[6:]: v for k, v in data.items() if k.startswith("model.")}, str(path))
+        try:
+            settings = json.loads(str(data.get("settings", "{}")))
+            provenance = json.loads(str(data.get("provenance", "{}")))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: settings/provenance are not valid JSON ({exc})") from None
+        try:
+            return cls(model=model, **{k: data[k] for k in PER_FRAME},
+                       added_at=data.get("added_at", np.zeros(0, np.int64)),
+                       neutral_frames=data.get("neutral_frames", np.zeros(0, np.int64)),
+                       settings=settings, provenance=provenance,
+                       image_size=tuple(int(x) for x in data.get("image_size", np.zeros(2, np.int64))),
+                       landmarks=data.get("landmarks"), metric=data.get("metric"))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+    def info(self) -> str:
+        """A readable summary."""
+        s = self.summary()
+        p = self.provenance
+        dur = float(self.timestamps[-1] - self.timestamps[0]) if self.n_frames > 1 else 0.0
+        lines = [
+            f"session: {self.n_frames} frames ({dur:.1f} s), {s['faces_found']} with a face",
+            f"input: {p.get('input', '?')}  ({self.image_size[0]}x{self.image_size[1]})",
+            f"model: {self.model.n_shapes} blendshapes on {self.model.n_vertices} vertices, "
+            f"groups {', '.join(self.model.group_names)}",
+            f"fit RMS: median {s['rms_mm_median']} mm, p95 {s['rms_mm_p95']} mm",
+            f"shapes added at frames: {', '.join(str(int(i)) for i in self.added_at[:20])}"
+            + (" ..." if len(self.added_at) > 20 else ""),
+            f"settings: policy {self.settings.get('policy', '?')}, threshold {self.settings.get('threshold_mm', '?')} mm",
+            f"facemorph {p.get('facemorph_version', '?')}, created {p.get('created', '?')}",
+        ]
+        if self.model.n_shapes:
+            used = np.nanmax(np.where(np.isfinite(self.weights), self.weights, 0), axis=0) if self.n_frames else []
+            lines.append("shapes: " + ", ".join(f"{n} (max {u:.2f})" for n, u in zip(self.model.names, used, strict=True)))
+        return "\n".join(lines)
