@@ -77,6 +77,9 @@ class CaptureSettings:
         return asdict(self)
 
 
+STAGES = ("decode", "landmarks", "geometry", "fit")
+
+
 @dataclass
 class CaptureStats:
     """Timing per stage (seconds), counts, and the rates derived from them."""
@@ -84,7 +87,7 @@ class CaptureStats:
     frames: int = 0
     faces: int = 0
     dropped: int = 0
-    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(("decode", "landmarks", "geometry", "fit"), 0.0))
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
 
     def fps_by_stage(self) -> dict[str, float]:
@@ -208,6 +211,8 @@ class Capture:
         self._rows: dict[str, list] = {k: [] for k in ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm",
                                                        "sse_cm2", "group_rms_mm")}
         self._landmarks: list[NDArray[np.float32]] = []
+        self._metric_keep: dict[int, NDArray[np.float32]] = {}
+        self._signal: dict[int, float] = {}
         self._metric_rows: list[int] = []
         self._store: _FrameStore | None = None
         self._neutral_fixed: NDArray[np.float64] | None = None
@@ -227,6 +232,8 @@ class Capture:
         self.image_size = s.image_size
         self.neutral_frames = s.neutral_frames
         self.offset_t = float(s.timestamps[-1]) + 1e-3 if s.n_frames else 0.0
+        if s.signal_mm is not None:
+            self._signal = {i: float(v) for i, v in enumerate(s.signal_mm) if np.isfinite(v)}
         self._start_generator(s.model)
         self.generator.added_at = [int(i) for i in s.added_at]
         if s.landmarks is not None:
@@ -302,6 +309,9 @@ class Capture:
             self._rows["pose"][row] = pose
             for key in ("rms_mm", "max_mm", "sse_cm2", "group_rms_mm"):
                 self._rows[key][row] = getattr(res, key)
+        self._signal[row] = gen.last_signal_mm
+        if self.settings.keep_landmarks:
+            self._metric_keep[row] = np.asarray(metric, np.float32)
         if self.settings.refit:
             if self._store is None:
                 self._store = _FrameStore()
@@ -390,6 +400,14 @@ class Capture:
         provenance = {"input": self.input_name, "facemorph_version": __version__,
                       "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                       "models": _model_hashes(), "dropped_frames": self.stats.dropped}
+        signal = np.full(t, np.nan)
+        for row, v in self._signal.items():
+            signal[row] = v
+        metric = None
+        if self.settings.keep_landmarks:
+            metric = np.full((t, NUM_VERTICES, 3), np.nan, np.float32)
+            for row, m in self._metric_keep.items():
+                metric[row] = m
         return Session(
             model=model, timestamps=np.asarray(r["timestamps"], np.float64), found=np.asarray(r["found"], bool),
             weights=weights, pose=np.asarray(r["pose"], np.float64).reshape(t, 4, 4),
@@ -399,7 +417,8 @@ class Capture:
             neutral_frames=np.asarray(self.neutral_frames, np.int64), settings=self.settings.as_dict(),
             provenance=provenance, image_size=self.image_size,
             landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_VERTICES, 3)
-            if self.settings.keep_landmarks and len(self._landmarks) == t else None)
+            if self.settings.keep_landmarks and len(self._landmarks) == t else None,
+            metric=metric, signal_mm=signal)
 
     def close(self) -> None:
         if self._store is not None:

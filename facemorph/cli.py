@@ -124,30 +124,21 @@ def cmd_landmarks(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The embedded default: the landmark run on a photo shipped in a dependency."""
-    import cv2
+    """The embedded default: a synthetic expressive clip from a shipped photo, then the full capture."""
+    import time
 
-    from .preview import draw_landmarks
+    from .demo import run_demo
 
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    args.metric = True
-    summary = run_landmarks("sample:astronaut", out / "landmarks.npz", None, args)
-    from .files import load_npz
-    from .sources import sample_image
-
-    data = load_npz(out / "landmarks.npz")
+    t0 = time.perf_counter()
+    bar = _progress(None, "demo capture")
     try:
-        from .canonical import load_canonical_face
-        from .preview import mesh_edges
-
-        edges = mesh_edges(load_canonical_face().faces)
-    except (ImportError, ValueError):
-        edges = None
-    image = draw_landmarks(sample_image("astronaut"), data["landmarks"][0], edges)
-    cv2.imwrite(str(out / "landmarks.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    summary["wrote"] = [str(out / "landmarks.npz"), str(out / "landmarks.png")]
-    _emit(args, summary, "demo wrote: " + ", ".join(summary["wrote"]))
+        summary = run_demo(Path(args.output), on_progress=lambda cap, item: bar.update(1))
+    finally:
+        bar.close()
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    _emit(args, summary, f"demo: {summary['frames']} frames, {summary['blendshapes']} blendshapes, "
+          f"RMS median {summary['rms_mm_median']} mm, {summary['seconds']} s; wrote:\n  "
+          + "\n  ".join(summary["wrote"]))
     return 0
 
 
@@ -311,6 +302,22 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    from .render import render_session
+    from .session import Session
+
+    try:
+        w, h = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--size: expected WxH in pixels, got {args.size!r}") from None
+    bar = _progress(None, "render")
+    paths = render_session(Session.load(args.session), args.output, args.view, _parse_slice(args.frames), (w, h))
+    bar.close()
+    summary = {"view": args.view, "written": len(paths), "output": str(args.output)}
+    _emit(args, summary, f"rendered {args.view} -> {args.output} ({len(paths)} file(s))")
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------------------
 
 
@@ -385,7 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit with a frozen model: MODEL.npz SEQ.npz, or SESSION.npz INPUT")
     p.add_argument("model", help="MODEL.npz, or a SESSION.npz")
     p.add_argument("sequence", help="SEQ.npz (with a model), or a clip/folder/image/cam:N (with a session)")
-    p.add_argument("-o", "--output", required=True, help="WEIGHTS.npz (weights (T,k), rms_mm (T,)), or a new SESSION.npz")
+    p.add_argument("-o", "--output", required=True,
+                   help="WEIGHTS.npz (weights (T,k), rms_mm (T,)), or a new SESSION.npz")
     p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
     p.add_argument("--json", action="store_true")
     _add_generation_args(p)
@@ -404,15 +412,23 @@ def build_parser() -> argparse.ArgumentParser:
     _add_source_args(p)
     p.set_defaults(func=cmd_capture)
 
+    p = sub.add_parser("render", help="offscreen renders of a session: error, model or shapes")
+    p.add_argument("session")
+    p.add_argument("-o", "--output", required=True, help="OUT.mp4, a folder for PNGs, or shapes.png")
+    p.add_argument("--view", choices=("error", "model", "shapes"), default="error")
+    p.add_argument("--frames", help="A:B frame range")
+    p.add_argument("--size", default="480x360", help="WxH pixels")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_render)
+
     p = sub.add_parser("info", help="a readable summary of a session")
     p.add_argument("session")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("demo", help="run the main job on an embedded default")
-    p.add_argument("-o", "--output", default="facemorph-demo", help="output folder")
+    p = sub.add_parser("demo", help="run the main job on an embedded default (no camera, no files)")
+    p.add_argument("-o", "--output", default="facemorph-demo", help="output folder (default ./facemorph-demo)")
     p.add_argument("--json", action="store_true")
-    _add_source_args(p)
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -22,6 +22,8 @@ key                    shape, dtype                meaning
 ``image_size``         (2,) int64                  width, height in pixels
 ``landmarks``          (T, 468, 3) float32         optional (--keep-landmarks): image pixels
 ``metric``             (T, 468, 3) float32         optional (--keep-landmarks): cm, face frame
+``signal_mm``          (T,) float64                optional: what generation compared with the
+                                                   threshold at capture time (mm)
 =====================  ==========================  ==============================================
 """
 
@@ -62,6 +64,7 @@ class Session:
     image_size: tuple[int, int] = (0, 0)
     landmarks: NDArray[np.float32] | None = None
     metric: NDArray[np.float32] | None = None
+    signal_mm: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         t = len(self.timestamps)
@@ -73,6 +76,8 @@ class Session:
             if value.shape != shape:
                 raise ValueError(f"{name}: expected shape {shape} for {t} frames, {k} shapes, {g} groups; "
                                  f"got {value.shape}")
+        if self.signal_mm is not None and np.shape(self.signal_mm) != (t,):
+            raise ValueError(f"signal_mm: expected shape ({t},), got {np.shape(self.signal_mm)}")
         for name in ("landmarks", "metric"):
             value = getattr(self, name)
             if value is not None and np.asarray(value).shape != (t, self.model.n_vertices, 3):
@@ -107,6 +112,8 @@ class Session:
             out["landmarks"] = np.asarray(self.landmarks, np.float32)
         if self.metric is not None:
             out["metric"] = np.asarray(self.metric, np.float32)
+        if self.signal_mm is not None:
+            out["signal_mm"] = np.asarray(self.signal_mm, np.float64)
         return out
 
     def save(self, path: str | Path) -> Path:
@@ -140,7 +147,7 @@ class Session:
                        neutral_frames=data.get("neutral_frames", np.zeros(0, np.int64)),
                        settings=settings, provenance=provenance,
                        image_size=tuple(int(x) for x in data.get("image_size", np.zeros(2, np.int64))),
-                       landmarks=data.get("landmarks"), metric=data.get("metric"))
+                       landmarks=data.get("landmarks"), metric=data.get("metric"), signal_mm=data.get("signal_mm"))
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None
 
@@ -157,10 +164,12 @@ class Session:
             f"fit RMS: median {s['rms_mm_median']} mm, p95 {s['rms_mm_p95']} mm",
             f"shapes added at frames: {', '.join(str(int(i)) for i in self.added_at[:20])}"
             + (" ..." if len(self.added_at) > 20 else ""),
-            f"settings: policy {self.settings.get('policy', '?')}, threshold {self.settings.get('threshold_mm', '?')} mm",
+            f"settings: policy {self.settings.get('policy', '?')}, "
+            f"threshold {self.settings.get('threshold_mm', '?')} mm",
             f"facemorph {p.get('facemorph_version', '?')}, created {p.get('created', '?')}",
         ]
         if self.model.n_shapes:
             used = np.nanmax(np.where(np.isfinite(self.weights), self.weights, 0), axis=0) if self.n_frames else []
-            lines.append("shapes: " + ", ".join(f"{n} (max {u:.2f})" for n, u in zip(self.model.names, used, strict=True)))
+            pairs = zip(self.model.names, used, strict=True)
+            lines.append("shapes: " + ", ".join(f"{n} (max {u:.2f})" for n, u in pairs))
         return "\n".join(lines)

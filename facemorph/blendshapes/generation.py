@@ -36,6 +36,10 @@ from .solver import BoundedSolver, FitResult
 log = logging.getLogger(__name__)
 
 POLICIES = ("default", "paper")
+#: A shape counts as saturated at weights above 1 - SATURATED; it is extended when the frame's
+#: residual points its way with at least this cosine.
+SATURATED = 1e-3
+EXTEND_COS = 0.7
 #: Refinement rounds at the end of a take (online rounds are 1 every ``refine_every`` frames).
 FINAL_REFINE_ITERATIONS = 3
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
@@ -146,6 +150,10 @@ class AutoGenerator:
         self._seen = 0
         self._rng = np.random.default_rng(self.settings.seed)
         self.refinements = 0
+        self.extended = 0
+        #: what the last frame's generation test compared with the threshold (mm): the largest group
+        #: RMS of the regularised residual (default policy), or the frame RMS (paper policy)
+        self.last_signal_mm = float("nan")
 
     # --- shapes -----------------------------------------------------------------------------------
 
@@ -263,6 +271,7 @@ class AutoGenerator:
         s = self.settings
         gw = self.model.group_weights
         if s.policy == "paper":
+            self.last_signal_mm = res.rms_mm
             tol = s.tolerance_sse if s.tolerance_sse is not None else (s.threshold_mm / 10.0) ** 2 * len(frame)
             if res.sse_cm2 <= tol:
                 return 0
@@ -279,6 +288,7 @@ class AutoGenerator:
         missed = self._process(res.residual, frame)
         e2 = (missed**2).sum(axis=1)
         signal_mm = 10.0 * np.sqrt((gw @ e2) / np.maximum(gw.sum(axis=1), 1e-300))
+        self.last_signal_mm = float(signal_mm.max())
         over = np.flatnonzero(signal_mm > s.threshold_mm)
         if s.tolerance_sse is not None and res.sse_cm2 <= s.tolerance_sse:
             over = over[:0]
@@ -288,11 +298,44 @@ class AutoGenerator:
         n = 0
         for g in over[np.argsort(-signal_mm[over])]:
             eff = gw[g][:, None] * d
+            if s.source == "residual" and self._extend_saturated(int(g), eff, missed, res.weights):
+                n += 1
+                continue
             if self._novelty(eff) < s.novelty or not self._make_room():
                 continue
             self.add_shape(d, int(g))
             n += 1
         return n
+
+    def _extend_saturated(self, g: int, eff: NDArray[np.float64], missed: NDArray[np.float64],
+                          weights: NDArray[np.float64]) -> bool:
+        """Grow a shape of group ``g`` that is at full weight when the frame goes further the same way.
+
+        A shape born at the onset of an expression saturates at weight 1 as the expression grows; rather
+        than piling a new shape on it for every step, its delta absorbs the residual when they point the
+        same way (cosine >= EXTEND_COS), so weight 1 stays the expression's extreme, as animators expect.
+        """
+        sg = self.model.shape_group
+        w = np.zeros(len(sg))
+        w[: min(len(weights), len(sg))] = weights[: len(sg)]  # shapes added this frame: weight 0
+        sat = np.flatnonzero((sg == g) & (w >= 1.0 - SATURATED))
+        if not len(sat):
+            return False
+        m3 = self.solver._m3
+        v = eff.reshape(-1)
+        vn = np.sqrt(v @ (m3 * v))
+        rows = self.solver._a[sat]
+        cos = (rows * m3) @ v / np.maximum(np.sqrt(np.einsum("ij,ij->i", rows * m3, rows)) * vn, 1e-300)
+        j = int(np.argmax(cos))
+        if cos[j] < EXTEND_COS:
+            return False
+        deltas = self.model.deltas.copy()
+        deltas[sat[j]] += missed
+        prev = self.solver.prev
+        self._install(replace_deltas(self.model, deltas))
+        self.solver.prev = prev
+        self.extended += 1
+        return True
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS) -> None:
         """End of a take: refine every shape on the remembered frames (default policy only)."""

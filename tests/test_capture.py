@@ -1,0 +1,234 @@
+"""The main job end to end: demo clip, capture, sessions, interruption, resume, live mode, renders."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from facemorph.capture import CaptureSettings, capture
+from facemorph.cli import main
+from facemorph.demo import make_demo_clip, run_demo, write_clip
+from facemorph.render import ERROR_SCALE_CM, MeshRenderer, error_colours, error_image
+from facemorph.session import Session
+from facemorph.sources import Frame, FrameSource
+
+
+@pytest.fixture(scope="module")
+def demo_clip(tmp_path_factory):
+    clip = make_demo_clip()
+    path = write_clip(tmp_path_factory.mktemp("demo") / "clip.mp4", clip)
+    return path, clip
+
+
+@pytest.fixture(scope="module")
+def demo_session(demo_clip, tmp_path_factory):
+    path, _ = demo_clip
+    out = tmp_path_factory.mktemp("session") / "take.npz"
+    return capture(path, out, CaptureSettings(keep_landmarks=True)), out
+
+
+def _best_correlations(truth: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per field: the best single shape's correlation, and the multiple correlation R of all shapes."""
+    w = np.nan_to_num(weights.astype(np.float64))
+    single, multiple = [], []
+    for j in range(truth.shape[1]):
+        c = [np.corrcoef(truth[:, j], w[:, k])[0, 1] if w[:, k].std() > 0 else 0.0 for k in range(w.shape[1])]
+        single.append(max(c))
+        x = np.c_[w, np.ones(len(w))]
+        coef, *_ = np.linalg.lstsq(x, truth[:, j], rcond=None)
+        multiple.append(np.corrcoef(x @ coef, truth[:, j])[0, 1])
+    return np.array(single), np.array(multiple)
+
+
+def test_demo_capture_finds_neutral_and_follows_the_fields(demo_clip, demo_session):
+    _, clip = demo_clip
+    session, _ = demo_session
+    assert session.found.all()
+    assert len(session.neutral_frames) > 0 and session.neutral_frames.max() < 60  # from the neutral start
+    assert 3 <= session.model.n_shapes <= 60
+    # shapes are created where the expressions are, not during the neutral start
+    assert any(60 <= a < len(clip.weights) for a in session.added_at)
+    single, multiple = _best_correlations(clip.weights, session.weights)
+    # jaw opening is followed by one shape; every field by the model as a whole (README: the
+    # synthetic blink barely moves the network's lid landmarks, which limits its single-shape score)
+    assert single[0] >= 0.75, single
+    assert single.min() >= 0.5, single
+    assert multiple[[0, 2]].min() >= 0.9 and multiple.min() >= 0.75, multiple
+    settled = session.rms_mm[90:]
+    assert np.nanmedian(settled) < 1.0  # under the 1 mm threshold once the model settles
+
+
+def test_session_round_trip(demo_session, tmp_path):
+    session, path = demo_session
+    back = Session.load(path)
+    for key, value in session.arrays().items():
+        if key == "provenance":
+            continue
+        assert np.array_equal(back.arrays()[key], value, equal_nan=value.dtype.kind == "f"), key
+    copy = back.save(tmp_path / "copy.npz")
+    assert np.array_equal(Session.load(copy).weights, back.weights, equal_nan=True)
+
+
+def test_session_validation(demo_session, tmp_path):
+    session, path = demo_session
+    np.savez(tmp_path / "future.npz", session_format=99)
+    with pytest.raises(ValueError, match="newer than this facemorph"):
+        Session.load(tmp_path / "future.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a facemorph session"):
+        Session.load(tmp_path / "other.npz")
+    arrays = session.arrays()
+    arrays["weights"] = arrays["weights"][:, :1]
+    np.savez(tmp_path / "edited.npz", **arrays)
+    with pytest.raises(ValueError, match=r"edited.npz: weights: expected shape"):
+        Session.load(tmp_path / "edited.npz")
+    (tmp_path / "trunc.npz").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(ValueError, match=r"trunc\.npz"):
+        Session.load(tmp_path / "trunc.npz")
+
+
+def test_weights_in_bounds_and_gaps_are_nan(demo_clip, tmp_path):
+    _, clip = demo_clip
+    frames = [Frame(f, i / 30, i) for i, f in enumerate(clip.frames[:120])]
+    for i in range(70, 80):
+        frames[i] = Frame(np.zeros_like(clip.frames[0]), i / 30, i)  # no face for a third of a second
+    src = FrameSource("test", 30.0, len(frames), False, iter(frames))
+    session = capture(src, tmp_path / "gaps.npz")
+    assert session.found.tolist() == [i < 70 or i >= 80 for i in range(120)]
+    w = session.weights
+    assert np.isnan(w[70:80]).all() and np.isfinite(w[80:]).all()
+    assert np.nanmin(w) >= 0 and np.nanmax(w) <= 1
+    assert np.isnan(session.pose[70:80]).all()
+
+
+def test_resume_continues_a_session(demo_clip, tmp_path):
+    path, clip = demo_clip
+    out = tmp_path / "take.npz"
+    first = capture(path, out, max_frames=150)
+    assert first.n_frames == 150
+    resumed = capture(path, out, resume=True)
+    assert resumed.n_frames == len(clip.frames)
+    assert resumed.model.n_shapes >= first.model.n_shapes
+    assert np.allclose(resumed.model.neutral, first.model.neutral)
+    assert np.all(np.diff(resumed.timestamps) > 0)
+
+
+def test_stop_event_saves_a_loadable_session(demo_clip, tmp_path):
+    path, _ = demo_clip
+    stop = threading.Event()
+    out = tmp_path / "stopped.npz"
+
+    def on_frame(cap, item):
+        if cap.stats.frames == 100:
+            stop.set()
+
+    session = capture(path, out, stop=stop, on_frame=on_frame)
+    assert 100 <= session.n_frames < 200
+    assert Session.load(out).n_frames == session.n_frames
+    assert session.provenance["stats"]["interrupted"] is True
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_capture_leaves_a_loadable_session(demo_clip, tmp_path, sig):
+    path, clip = demo_clip
+    out = tmp_path / "signalled.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "facemorph.cli", "capture", str(path), "-o", str(out), "--live",
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(6.0)  # model start-up, then about 2 s of real-time capture
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["interrupted"] is True
+    session = Session.load(out)
+    assert 0 < session.n_frames < len(clip.frames)
+
+
+def test_live_mode_counts_drops_when_a_stage_is_slow(monkeypatch, demo_clip):
+    _, clip = demo_clip
+    import facemorph.landmarks.tracker as tracker_mod
+
+    real_call = tracker_mod.FaceTracker.__call__
+
+    def slow(self, image, timestamp=0.0):
+        time.sleep(0.1)  # a 10 frames/s landmark stage against a 30 frames/s source
+        return real_call(self, image, timestamp)
+
+    monkeypatch.setattr(tracker_mod.FaceTracker, "__call__", slow)
+    frames = [Frame(f, i / 30, i) for i, f in enumerate(clip.frames[:60])]
+    src = FrameSource("live-test", 30.0, 60, False, iter(frames))
+    t0 = time.perf_counter()
+    session = capture(src, None, live=True)
+    wall = time.perf_counter() - t0
+    dropped = session.provenance["stats"]["dropped"]
+    assert dropped > 20 and session.n_frames + dropped == 60
+    assert wall < 6.0  # real time (2 s of video), not 60 x 0.1 s of backlog
+
+
+def test_live_mode_on_a_30fps_clip_drops_nothing(demo_clip):
+    path, _ = demo_clip
+    session = capture(path, None, live=True, max_frames=90)
+    assert session.provenance["stats"]["dropped"] == 0 and session.n_frames == 90
+
+
+def test_demo_writes_its_outputs(tmp_path):
+    summary = run_demo(tmp_path / "demo")
+    names = {p.split("/")[-1] for p in summary["wrote"]}
+    assert {"clip.mp4", "session.npz", "error.png", "shapes.png"} <= names
+    assert sum(n.startswith("error_") for n in names) >= 4
+    assert summary["blendshapes"] > 0
+
+
+def test_render_colours_match_the_error_scale():
+    from facemorph.canonical import load_canonical_face
+
+    face = load_canonical_face()
+    renderer = MeshRenderer((240, 180))
+    # left half of the face 0 error, right half saturated
+    err = np.where(face.vertices[:, 0] > 0, 2 * ERROR_SCALE_CM, 0.0)
+    img = error_image(renderer, face.vertices, face.faces, err)
+    face_img = img[:, :240]
+    blue = (face_img[..., 2] > 100) & (face_img[..., 0] < 40)
+    red = (face_img[..., 0] > 100) & (face_img[..., 2] < 40)
+    # subject's left (+x) is on the image's right: red on the right half, blue on the left
+    assert red[:, 120:].sum() > 1000 and blue[:, :120].sum() > 1000
+    assert red[:, :110].sum() < 50 and blue[:, 130:].sum() < 50
+    assert np.allclose(error_colours(np.array([0.0]))[0], [0, 0, 0.5], atol=0.01)  # dark blue at 0
+    assert error_colours(np.array([5.0]))[0, 0] > 0.45  # red at and beyond the scale
+    bar = img[:, 240:]
+    assert (bar[..., 0] > 100).any() and (bar[..., 2] > 100).any()  # the colour bar is drawn
+
+
+def test_cli_capture_info_fit_render(demo_clip, tmp_path, capsys):
+    path, _ = demo_clip
+    out = tmp_path / "cli.npz"
+    assert main(["capture", str(path), "-o", str(out), "--max-frames", "120", "--json", "--keep-landmarks"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for key in ("frames", "faces_found", "blendshapes", "rms_mm_median", "rms_mm_p95", "fps", "fps_by_stage"):
+        assert key in summary
+    assert set(summary["fps_by_stage"]) == {"decode", "landmarks", "geometry", "fit"}
+    assert main(["capture", str(path), "-o", str(out)]) == 2  # exists: refuses without --resume/--force
+    assert "exists" in capsys.readouterr().err
+    assert main(["info", str(out)]) == 0
+    assert "blendshapes" in capsys.readouterr().out
+    refit = tmp_path / "refit.npz"
+    assert main(["fit", str(out), str(path), "-o", str(refit), "--max-frames", "60", "--json"]) == 0
+    fitted = Session.load(refit)
+    assert fitted.n_frames == 60 and fitted.model.n_shapes == Session.load(out).model.n_shapes
+    assert main(["render", str(out), "-o", str(tmp_path / "r"), "--frames", "100:103"]) == 0
+    assert len(list((tmp_path / "r").glob("*.png"))) == 3
+    assert main(["render", str(out), "-o", str(tmp_path / "bad"), "--size", "big"]) == 2
+
+
+def test_capture_settings_validation(tmp_path):
+    with pytest.raises(ValueError, match="not a capture setting"):
+        capture("sample:astronaut", None, thresold_mm=1.0)
+    with pytest.raises(ValueError, match="no such file"):
+        capture(tmp_path / "missing.mp4", None)
