@@ -141,9 +141,18 @@ def test_signal_mid_capture_leaves_a_loadable_session(demo_clip, tmp_path, sig):
     out = tmp_path / "signalled.npz"
     proc = subprocess.Popen([sys.executable, "-m", "facemorph.cli", "capture", str(path), "-o", str(out), "--live",
                              "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(6.0)  # model start-up, then about 2 s of real-time capture
+    # wait until the capture is under way (the neutral is set after 2 s of video), then signal
+    deadline = time.monotonic() + 120
+    seen = []
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        seen.append(line)
+        if "neutral set" in line or not line:
+            break
+    time.sleep(0.5)
     proc.send_signal(sig)
-    stdout, stderr = proc.communicate(timeout=60)
+    stdout, rest = proc.communicate(timeout=60)
+    stderr = "".join(seen) + rest
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout)
     assert summary["interrupted"] is True

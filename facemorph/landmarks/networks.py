@@ -27,7 +27,7 @@ def make_session(path: Path, threads: int = 1):  # -> onnxruntime.InferenceSessi
     """One CPU session with deliberate thread counts.
 
     ``threads`` intra-op threads (default 1: the other core decodes video and fits blendshapes);
-    sequential execution, since these are chain-like convolutional graphs.
+    sequential execution, since these are chain-like convolutional graphs; denormals flushed to zero.
     """
     import onnxruntime as ort
 
@@ -37,6 +37,9 @@ def make_session(path: Path, threads: int = 1):  # -> onnxruntime.InferenceSessi
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    # flush denormals to zero: PRelu tails produce them, and they cost ~9% of the landmark network's
+    # time; outputs stay within 1e-4 px of the TFLite interpreter (tests/test_models.py)
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
