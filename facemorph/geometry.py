@@ -34,6 +34,8 @@ DEFAULT_VERTICAL_FOV_DEG = 63.0
 ROBUST_CUTOFF_CM = 0.5
 #: Re-weighting rounds; the weights settle in two or three.
 ROBUST_ITERATIONS = 4
+#: The live path stops re-weighting early once no weight moves by more than this (weights are in [0, 1]).
+ROBUST_SETTLED = 1e-3
 
 
 @dataclass
@@ -131,19 +133,11 @@ class FaceGeometry:
         scale = np.full(t_all, np.nan)
         if found.any():
             q = self.rays(lm[found])
-            idx = self._rigid
-            ref = self.reference[idx]
-            w0 = self.rigid_weights[idx]
-            w = np.broadcast_to(w0, (len(q), len(idx))).copy()
-            for it in range(ROBUST_ITERATIONS if robust else 1):
-                s, rot, t = weighted_similarity(ref, q[:, idx], w)
-                if it == (ROBUST_ITERATIONS if robust else 1) - 1:
-                    break
-                # residuals in cm: the fitted reference vs the lifted landmarks, both at depth 1/s
-                pred = s[:, None, None] * np.einsum("tij,nj->tni", rot, ref) + t[:, None]
-                r = np.linalg.norm(q[:, idx] - pred, axis=2) / s[:, None]
-                u = np.clip(r / ROBUST_CUTOFF_CM, 0.0, 1.0)
-                w = w0 * (1.0 - u**2) ** 2
+            if len(q) == 1:  # the live path: one frame, plain matrix products
+                s, rot, t = self._fit_one(q[0], robust)
+                s, rot, t = np.array([s]), rot[None], t[None]
+            else:
+                s, rot, t = self._fit_many(q, robust)
             d0 = 1.0 / s
             # metric = R^T (d0 q - d0 t): the landmarks in the face frame, cm
             metric[found] = np.einsum("tji,tnj->tni", rot, d0[:, None, None] * (q - t[:, None]))
@@ -155,6 +149,40 @@ class FaceGeometry:
             scale[found] = self.focal * s
         res = GeometryResult(metric, pose, scale, found)
         return res
+
+    def _fit_many(self, q: NDArray[np.float64], robust: bool):
+        idx = self._rigid
+        ref = self.reference[idx]
+        w0 = self.rigid_weights[idx]
+        w = np.broadcast_to(w0, (len(q), len(idx))).copy()
+        rounds = ROBUST_ITERATIONS if robust else 1
+        for it in range(rounds):
+            s, rot, t = weighted_similarity(ref, q[:, idx], w)
+            if it == rounds - 1:
+                break
+            # residuals in cm: the fitted reference vs the lifted landmarks, both at depth 1/s
+            pred = s[:, None, None] * np.einsum("tij,nj->tni", rot, ref) + t[:, None]
+            r = np.linalg.norm(q[:, idx] - pred, axis=2) / s[:, None]
+            w = w0 * (1.0 - np.clip(r / ROBUST_CUTOFF_CM, 0.0, 1.0) ** 2) ** 2
+        return s, rot, t
+
+    def _fit_one(self, q: NDArray[np.float64], robust: bool):
+        idx = self._rigid
+        ref = self.reference[idx]
+        qi = q[idx]
+        w0 = self.rigid_weights[idx]
+        w = w0
+        rounds = ROBUST_ITERATIONS if robust else 1
+        for it in range(rounds):
+            s, rot, t = weighted_similarity(ref, qi, w)
+            if it == rounds - 1:
+                break
+            r = np.sqrt(((qi - (s * ref @ rot.T + t)) ** 2).sum(axis=1)) / s
+            w_new = w0 * (1.0 - np.minimum(r / ROBUST_CUTOFF_CM, 1.0) ** 2) ** 2
+            if np.abs(w_new - w).max() < ROBUST_SETTLED:
+                break
+            w = w_new
+        return s, rot, t
 
     def project(self, metric: NDArray[np.floating], pose: NDArray[np.floating]) -> NDArray[np.float64]:
         """Inverse of :meth:`solve_sequence` for one frame: (468, 3) cm face frame -> image landmarks.

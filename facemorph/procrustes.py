@@ -25,6 +25,9 @@ def weighted_similarity(src: NDArray[np.floating], dst: NDArray[np.floating], we
     -------
     s : () or (T,) scale, R : (3, 3) or (T, 3, 3) proper rotation (det +1), t : (3,) or (T, 3).
     """
+    if np.ndim(dst) == 2 and np.ndim(src) == 2 and np.ndim(weights) == 1:
+        return _similarity_one(np.asarray(src, np.float64), np.asarray(dst, np.float64),
+                               np.asarray(weights, np.float64), scale)
     single = np.ndim(dst) == 2
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
@@ -57,6 +60,23 @@ def weighted_similarity(src: NDArray[np.floating], dst: NDArray[np.floating], we
     if single:
         return s[0], rot[0], t[0]
     return s, rot, t
+
+
+def _similarity_one(src: NDArray[np.float64], dst: NDArray[np.float64], w: NDArray[np.float64],
+                    scale: bool) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """One frame of :func:`weighted_similarity` with plain matrix products (the live path)."""
+    wn = w / max(float(w.sum()), LENGTH_EPS_CM)
+    mu_s = wn @ src
+    mu_d = wn @ dst
+    a = src - mu_s
+    b = dst - mu_d
+    cov = (b * wn[:, None]).T @ a
+    u, sig, vt = np.linalg.svd(cov)
+    d = 1.0 if np.linalg.det(u @ vt) >= 0 else -1.0
+    corr = np.array([1.0, 1.0, d])
+    rot = (u * corr) @ vt
+    s = float(sig @ corr) / max(float(wn @ (a * a).sum(axis=1)), LENGTH_EPS_CM**2) if scale else 1.0
+    return np.float64(s), rot, mu_d - s * rot @ mu_s
 
 
 def apply_similarity(points: NDArray[np.floating], s, rot, t) -> NDArray[np.float64]:

@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     cv2.imwrite(str(out / "tolerance_sweep.png"), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
-    for policy, sweep, marker in (("default", (3.0, 2.0, 1.5, 1.0, 0.7), "o-"), ("paper", (50.0, 20.0, 10.0, 5.0, 2.0), "s--")):
+    sweeps = (("default", (3.0, 2.0, 1.5, 1.0, 0.7), "o-"), ("paper", (50.0, 20.0, 10.0, 5.0, 2.0), "s--"))
+    for policy, sweep, marker in sweeps:
         ks, gaps = [], []
         for value in sweep:
             settings = (GenerationSettings(threshold_mm=value) if policy == "default"
@@ -100,7 +101,8 @@ def main(argv=None) -> int:
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "lip_gap.png")
-    print(f"wrote {out / 'error_over_time.png'}, {out / 'tolerance_sweep.png'}, {out / 'lip_gap.png'} ({Path(clip).name})")
+    names = ", ".join(str(out / n) for n in ("error_over_time.png", "tolerance_sweep.png", "lip_gap.png"))
+    print(f"wrote {names} ({Path(clip).name})")
     return 0
 
 
