@@ -9,7 +9,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.facemorph-installed
 DEMO_DIR ?= facemorph-demo
 
-.PHONY: demo test setup system-packages models lint clean-venv
+.PHONY: demo test setup system-packages models node-tools lint clean-venv
 
 demo: setup
 	$(BIN)/facemorph demo -o $(DEMO_DIR)
@@ -17,7 +17,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
-setup: system-packages $(STAMP) models
+setup: system-packages $(STAMP) models node-tools
 
 system-packages:
 	@bash scripts/install_system_packages.sh
@@ -35,6 +35,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 # Builds the ONNX models into the cache (outside git) once; later runs only verify the hashes.
 models: $(STAMP)
 	$(BIN)/facemorph models
+
+# The Khronos glTF-Validator for the export tests (npm; exact version pinned in tools/package.json).
+node-tools: tools/node_modules/gltf-validator/package.json
+
+tools/node_modules/gltf-validator/package.json: tools/package.json
+	cd tools && npm install --no-audit --no-fund --no-package-lock --silent
 
 lint: setup
 	$(BIN)/ruff check .

@@ -302,6 +302,40 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .blendshapes import BlendshapeModel
+    from .export import write_csv, write_glb, write_obj_shapes
+    from .files import load_npz
+    from .session import Session
+
+    out = Path(args.output)
+    data = load_npz(args.session)
+    session = Session.load(args.session) if "session_format" in data else None
+    model = session.model if session is not None else BlendshapeModel.load(args.session)
+    fmt = args.format or {".glb": "glb", ".csv": "csv"}.get(out.suffix.lower())
+    if fmt is None:
+        raise UserError(f"{out}: give an output ending in .glb or .csv, or --format obj with a folder")
+    if fmt == "glb":
+        if session is None or args.shapes_only:
+            write_glb(out, model)
+        else:
+            times = session.timestamps
+            if args.fps:
+                times = np.arange(session.n_frames) / float(args.fps)
+            write_glb(out, model, session.weights, times, session.pose, "STEP" if args.step else "LINEAR")
+        written = [out]
+    elif fmt == "csv":
+        if session is None:
+            raise UserError(f"{args.session}: a model has no animation to write as CSV; give a session")
+        written = [write_csv(out, session)]
+    else:
+        written = write_obj_shapes(out, model)
+    summary = {"format": fmt, "written": [str(p) for p in written], "blendshapes": model.n_shapes,
+               "frames": session.n_frames if session is not None else 0}
+    _emit(args, summary, f"exported {fmt}: {len(written)} file(s) -> {out}")
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from .render import render_session
     from .session import Session
@@ -411,6 +445,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_capture_args(p)
     _add_source_args(p)
     p.set_defaults(func=cmd_capture)
+
+    p = sub.add_parser("export", help="a session or model to GLB (glTF 2.0), CSV or OBJ")
+    p.add_argument("session", help="SESSION.npz or MODEL.npz")
+    p.add_argument("-o", "--output", required=True, help="OUT.glb, OUT.csv, or a folder with --format obj")
+    p.add_argument("--format", choices=("glb", "csv", "obj"), help="default: from the output's suffix")
+    p.add_argument("--shapes-only", action="store_true", help="GLB without the animation")
+    p.add_argument("--fps", type=float, help="resample times to this rate (default: the session's timestamps)")
+    p.add_argument("--step", action="store_true", help="STEP interpolation instead of LINEAR")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("render", help="offscreen renders of a session: error, model or shapes")
     p.add_argument("session")

@@ -251,7 +251,8 @@ def plot_error(session, path: Path, threshold_mm: float) -> Path:
 def run_demo(out: Path, on_progress=None) -> dict:
     """The README's main job: make the clip, capture it, and write the results into ``out``.
 
-    Writes ``clip.mp4``, ``session.npz``, ``error.png`` (error over time), ``renders/*.png``
+    Writes ``clip.mp4``, ``session.npz``, ``demo.glb`` (glTF 2.0: shapes and animation),
+    ``error.png`` (error over time), ``renders/*.png``
     (error-coloured frames at each expression's peak) and ``shapes.png`` (every blendshape), and
     returns a summary naming them.
     """
@@ -266,7 +267,10 @@ def run_demo(out: Path, on_progress=None) -> dict:
     clip_path = write_clip(out / "clip.mp4", clip)
     settings = CaptureSettings(keep_landmarks=True)
     session = capture(clip_path, out / "session.npz", settings, on_frame=on_progress)
-    wrote = [clip_path, out / "session.npz", plot_error(session, out / "error.png", settings.threshold_mm)]
+    from .export import write_glb
+
+    wrote = [clip_path, out / "session.npz", plot_error(session, out / "error.png", settings.threshold_mm),
+             write_glb(out / "demo.glb", session.model, session.weights, session.timestamps, session.pose)]
     renderer = MeshRenderer()
     model = session.model
     frames = {"neutral": int(session.neutral_frames[0]) if len(session.neutral_frames) else 0}

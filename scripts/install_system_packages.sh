@@ -3,8 +3,10 @@
 #   libusb-1.0-0                     open3d needs it just to import
 #   libvulkan1 mesa-vulkan-drivers   software rendering (Filament on llvmpipe) for Open3D
 #   xvfb                             the app tests run the Open3D window under a virtual display
+#   nodejs npm (only without a node)  the Khronos glTF-Validator for the export tests
 set -euo pipefail
 packages=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers xvfb)
+command -v node >/dev/null 2>&1 && command -v npm >/dev/null 2>&1 || packages+=(nodejs npm)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -1,0 +1,151 @@
+"""glTF 2.0 binary (GLB) export with pygltflib: morph targets, weight animation and head pose.
+
+Layout: node 0 ``head`` (animated rotation and translation: the head pose, face frame -> camera
+frame) with child node 1 ``face`` holding the mesh. The mesh has the neutral (POSITION, NORMAL,
+indices) and one morph target per blendshape (POSITION deltas with accessor min/max), with names in
+``mesh.extras.targetNames``. One animation samples every frame: weights (frame-major, LINEAR or
+STEP) and the head's rotation and translation. Units: metres (facemorph's cm / 100); axes +Y up,
+right-handed, +Z toward the viewer (the face frame already is). Frames without a face hold the last
+pose and weights.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..blendshapes.model import BlendshapeModel
+from ..files import atomic_write
+from ..render import vertex_normals
+from .animation import pose_tracks, weight_track
+
+CM_TO_M = 0.01
+INTERPOLATIONS = ("LINEAR", "STEP")
+
+
+class _Blob:
+    """The GLB binary chunk, 4-byte aligned views."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def add(self, array: NDArray) -> tuple[int, int]:
+        while len(self.data) % 4:
+            self.data.append(0)
+        raw = np.ascontiguousarray(array).tobytes()
+        offset = len(self.data)
+        self.data.extend(raw)
+        return offset, len(raw)
+
+
+def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floating] | None = None,
+              times: NDArray[np.floating] | None = None, pose: NDArray[np.floating] | None = None,
+              interpolation: str = "LINEAR") -> Path:
+    """Write a GLB: the model, and when ``weights`` (T, k) and ``times`` (T,) s are given, its animation.
+
+    ``pose`` (T, 4, 4) face -> camera in cm animates the head node.
+    """
+    import pygltflib as g
+
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
+    blob = _Blob()
+    gltf = g.GLTF2(asset=g.Asset(generator="facemorph", version="2.0"), scene=0)
+    ARRAY, ELEMENT = 34962, 34963
+
+    def accessor(array: NDArray, kind: str, ctype: int, target: int | None = None, minmax: bool = False) -> int:
+        offset, length = blob.add(array)
+        gltf.bufferViews.append(g.BufferView(buffer=0, byteOffset=offset, byteLength=length, target=target))
+        acc = g.Accessor(bufferView=len(gltf.bufferViews) - 1, componentType=ctype, count=len(array), type=kind)
+        if minmax:
+            flat = array.reshape(len(array), -1)
+            acc.min = [float(x) for x in flat.min(axis=0)]
+            acc.max = [float(x) for x in flat.max(axis=0)]
+        gltf.accessors.append(acc)
+        return len(gltf.accessors) - 1
+
+    v = (model.neutral * CM_TO_M).astype(np.float32)
+    pos = accessor(v, g.VEC3, g.FLOAT, ARRAY, minmax=True)
+    nrm = accessor(vertex_normals(model.neutral, model.faces).astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
+    idx = accessor(model.faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
+    targets = []
+    for d in model.effective_deltas():
+        targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True)})
+    prim = g.Primitive(attributes=g.Attributes(POSITION=pos, NORMAL=nrm), indices=idx, mode=4,
+                       targets=targets or None)
+    mesh = g.Mesh(name="face", primitives=[prim], extras={"targetNames": list(model.names)})
+    if model.n_shapes:
+        mesh.weights = [0.0] * model.n_shapes
+    gltf.meshes.append(mesh)
+    gltf.nodes.extend([g.Node(name="head", children=[1]), g.Node(name="face", mesh=0)])
+    gltf.scenes.append(g.Scene(nodes=[0]))
+    if weights is not None and times is not None and len(times):
+        t = np.asarray(times, np.float64)
+        t = (t - t[0]).astype(np.float32)
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("times: expected strictly increasing timestamps")
+        inp = accessor(t, g.SCALAR, g.FLOAT, minmax=True)
+        anim = g.Animation(name="performance", samplers=[], channels=[])
+        if model.n_shapes:
+            w = weight_track(weights).astype(np.float32).reshape(-1)  # frame-major: k values per frame
+            out = accessor(w, g.SCALAR, g.FLOAT)
+            anim.samplers.append(g.AnimationSampler(input=inp, output=out, interpolation=interpolation))
+            anim.channels.append(g.AnimationChannel(sampler=len(anim.samplers) - 1,
+                                                    target=g.AnimationChannelTarget(node=1, path="weights")))
+        if pose is not None:
+            quat, trans = pose_tracks(pose)
+            for values, kind, path_name in ((quat, g.VEC4, "rotation"), (trans * CM_TO_M, g.VEC3, "translation")):
+                out = accessor(values.astype(np.float32), kind, g.FLOAT)
+                anim.samplers.append(g.AnimationSampler(input=inp, output=out, interpolation=interpolation))
+                anim.channels.append(g.AnimationChannel(sampler=len(anim.samplers) - 1,
+                                                        target=g.AnimationChannelTarget(node=0, path=path_name)))
+        if anim.channels:
+            gltf.animations.append(anim)
+    gltf.buffers.append(g.Buffer(byteLength=len(blob.data)))
+    gltf.set_binary_blob(bytes(blob.data))
+    path = Path(path)
+    with atomic_write(path) as fh:
+        fh.write(b"".join(gltf.save_to_bytes()))
+    return path
+
+
+def read_glb(path: str | Path) -> dict[str, NDArray]:
+    """Arrays back from a GLB written by :func:`write_glb` (cm): neutral, deltas, faces, names, times,
+    weights, rotation (x, y, z, w), translation."""
+    import pygltflib as g
+
+    gltf = g.GLTF2().load(str(path))
+    blob = gltf.binary_blob()
+    dtypes = {g.FLOAT: np.float32, g.UNSIGNED_INT: np.uint32, g.UNSIGNED_SHORT: np.uint16}
+    sizes = {g.SCALAR: 1, g.VEC3: 3, g.VEC4: 4}
+
+    def read(i: int) -> NDArray:
+        acc = gltf.accessors[i]
+        view = gltf.bufferViews[acc.bufferView]
+        n = acc.count * sizes[acc.type]
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        arr = np.frombuffer(blob, dtypes[acc.componentType], n, start)
+        return arr.reshape(acc.count, -1) if sizes[acc.type] > 1 else arr
+
+    prim = gltf.meshes[0].primitives[0]
+    out: dict[str, NDArray] = {
+        "neutral": read(prim.attributes.POSITION).astype(np.float64) / CM_TO_M,
+        "faces": read(prim.indices).astype(np.int64).reshape(-1, 3),
+        "names": np.array(gltf.meshes[0].extras.get("targetNames", []), np.str_),
+    }
+    deltas = [read(tg["POSITION"]).astype(np.float64) / CM_TO_M for tg in (prim.targets or [])]
+    out["deltas"] = np.stack(deltas) if deltas else np.zeros((0, len(out["neutral"]), 3))
+    for anim in gltf.animations[:1]:
+        for ch in anim.channels:
+            sampler = anim.samplers[ch.sampler]
+            out["times"] = read(sampler.input).astype(np.float64)
+            values = read(sampler.output).astype(np.float64)
+            if ch.target.path == "weights":
+                out["weights"] = values.reshape(len(out["times"]), -1)
+            elif ch.target.path == "rotation":
+                out["rotation"] = values
+            elif ch.target.path == "translation":
+                out["translation"] = values / CM_TO_M
+    return out

@@ -1,0 +1,119 @@
+"""Export: GLB (validated by the Khronos glTF-Validator, re-imported with pygltflib), CSV, OBJ."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facemorph.blendshapes import BlendshapeModel
+from facemorph.cli import main
+from facemorph.export import read_glb, write_csv, write_glb, write_obj_shapes
+from facemorph.export.animation import hold_gaps
+from facemorph.meshio import read_obj
+from facemorph.session import Session
+from facemorph.synthetic import expression_fields
+
+ROOT = Path(__file__).resolve().parents[1]
+VALIDATOR = ROOT / "tools" / "gltf_validate.mjs"
+
+
+def _session() -> Session:
+    from facemorph.canonical import load_canonical_face
+
+    face = load_canonical_face()
+    fields = expression_fields()
+    names = ["jaw_open", "smile_left", "brow_raise"]
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"], deltas=np.stack([fields[n] for n in names]), names=names,
+                            shape_group=np.zeros(3, np.int64))
+    t = 40
+    rng = np.random.default_rng(0)
+    weights = rng.uniform(0, 1, (t, 3)).astype(np.float32)
+    found = np.ones(t, bool)
+    found[10:13] = False
+    weights[~found] = np.nan
+    pose = np.tile(np.eye(4), (t, 1, 1))
+    pose[:, :3, 3] = [0, 0, -50]
+    angles = np.linspace(0, 0.3, t)
+    c, sn = np.cos(angles), np.sin(angles)
+    pose[:, 0, 0], pose[:, 0, 2], pose[:, 2, 0], pose[:, 2, 2] = c, sn, -sn, c  # a yaw turn
+    pose[~found] = np.nan
+    return Session(model=model, timestamps=np.arange(t) / 30.0, found=found, weights=weights, pose=pose,
+                   rms_mm=np.zeros(t), max_mm=np.zeros(t), sse_cm2=np.zeros(t), group_rms_mm=np.zeros((t, 1)))
+
+
+def validate(path: Path) -> dict:
+    if shutil.which("node") is None or not (ROOT / "tools" / "node_modules" / "gltf-validator").is_dir():
+        pytest.fail("the glTF validator is not installed: run `make setup` (npm install in tools/)")
+    out = subprocess.run(["node", str(VALIDATOR), str(path)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def test_glb_validates_and_round_trips(tmp_path):
+    s = _session()
+    path = write_glb(tmp_path / "take.glb", s.model, s.weights, s.timestamps, s.pose)
+    report = validate(path)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    back = read_glb(path)
+    assert np.allclose(back["neutral"], s.model.neutral, atol=1e-5)  # float32 metres -> cm
+    assert np.allclose(back["deltas"], s.model.effective_deltas(), atol=1e-5)
+    assert np.array_equal(back["faces"], s.model.faces)
+    assert back["names"].tolist() == s.model.names
+    assert np.allclose(back["times"], s.timestamps, atol=1e-6)
+    w = back["weights"]
+    assert w.min() >= 0 and w.max() <= 1
+    ok = s.found
+    assert np.allclose(w[ok], s.weights[ok], atol=1e-6)
+    assert np.allclose(w[10:13], w[9])  # gaps hold the last frame, never zero
+    assert np.allclose(back["translation"][ok], s.pose[ok, :3, 3], atol=1e-4)
+    from scipy.spatial.transform import Rotation
+
+    assert np.allclose(Rotation.from_quat(back["rotation"][ok]).as_matrix(), s.pose[ok, :3, :3], atol=1e-5)
+
+
+def test_shapes_only_glb_validates(tmp_path):
+    s = _session()
+    report = validate(write_glb(tmp_path / "shapes.glb", s.model))
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+
+
+def test_csv_columns_and_rows(tmp_path):
+    s = _session()
+    rows = list(csv.reader(write_csv(tmp_path / "take.csv", s).open()))
+    assert rows[0][:2] == ["time_s", "face_found"] and rows[0][2:5] == s.model.names
+    assert rows[0][-6:] == ["head_rx_deg", "head_ry_deg", "head_rz_deg", "head_tx_cm", "head_ty_cm", "head_tz_cm"]
+    assert len(rows) == 1 + s.n_frames
+    assert rows[11][1] == "0" and rows[11][2:5] == rows[10][2:5]  # a gap holds the weights
+    assert float(rows[1][-1]) == pytest.approx(-50.0)
+
+
+def test_obj_shapes_keep_vertex_order(tmp_path):
+    s = _session()
+    paths = write_obj_shapes(tmp_path / "obj", s.model)
+    assert [p.name for p in paths] == ["neutral.obj", "jaw_open.obj", "smile_left.obj", "brow_raise.obj"]
+    v, f = read_obj(paths[1])
+    assert np.allclose(v, s.model.neutral + s.model.effective_deltas()[0], atol=1e-5)
+    assert np.array_equal(f, s.model.faces)
+
+
+def test_hold_gaps():
+    x = np.array([[np.nan], [1.0], [np.nan], [np.nan], [2.0]])
+    assert hold_gaps(x).ravel().tolist() == [1.0, 1.0, 1.0, 1.0, 2.0]
+
+
+def test_cli_export(tmp_path, capsys):
+    s = _session()
+    s.save(tmp_path / "s.npz")
+    assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "a.glb"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 40
+    assert validate(tmp_path / "a.glb")["numErrors"] == 0
+    assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "a.csv")]) == 0
+    assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "objs"), "--format", "obj"]) == 0
+    assert len(list((tmp_path / "objs").glob("*.obj"))) == 4
+    assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "a.fbx")]) == 2
