@@ -17,6 +17,22 @@ def shared_data() -> Path | None:
     return path if path.is_dir() else None
 
 
+def shared_or_skip() -> Path | None:
+    """The shared data folder, or None after saying what is skipped."""
+    data = shared_data()
+    if data is None:
+        print("skipped: ../shared/data is absent (set FACEMORPH_SHARED to its path)")
+    return data
+
+
+def max_frames_args(doc: str, argv=None):
+    import argparse
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--max-frames", type=int, default=None)
+    return parser.parse_args(argv)
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     return f"{os.cpu_count()} cores, {cpu}, no GPU, Python {platform.python_version()}"

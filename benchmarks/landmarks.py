@@ -13,7 +13,6 @@ Usage: python benchmarks/landmarks.py [--max-frames N]
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import tempfile
@@ -24,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import ROOT, shared_data, table, write_results
+from benchmarks.common import ROOT, max_frames_args, shared_or_skip, table, write_results
 from facemorph.landmarks import FaceTracker
 from facemorph.sources import open_source
 
@@ -58,12 +57,9 @@ def nme(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--max-frames", type=int, default=None)
-    args = parser.parse_args(argv)
-    data = shared_data()
+    args = max_frames_args(__doc__, argv)
+    data = shared_or_skip()
     if data is None:
-        print("skipped: ../shared/data is absent (set FACEMORPH_SHARED to its path)")
         return 0
     py = mediapipe_python()
     rows, per_clip = [], {}

@@ -11,7 +11,6 @@ Usage: python benchmarks/pipeline.py [--max-frames N]
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import tempfile
@@ -22,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import ROOT, shared_data, table, write_results
+from benchmarks.common import ROOT, max_frames_args, shared_or_skip, table, write_results
 from benchmarks.landmarks import mediapipe_python
 from facemorph.capture import capture
 from facemorph.sources import Frame, FrameSource, open_source
@@ -31,12 +30,9 @@ PAPER_FPS = 20.0
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--max-frames", type=int, default=None)
-    args = parser.parse_args(argv)
-    data = shared_data()
+    args = max_frames_args(__doc__, argv)
+    data = shared_or_skip()
     if data is None:
-        print("skipped: ../shared/data is absent (set FACEMORPH_SHARED to its path)")
         return 0
     py = mediapipe_python()
     rows = []

@@ -68,6 +68,7 @@ class CaptureSettings:
     mirror: bool = False
     max_frames: int | None = None
     refit: bool = True
+    stream: str | None = None
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
@@ -480,6 +481,11 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     source = input if isinstance(input, FrameSource) else open_source(
         input, rotate=settings.rotate, mirror=settings.mirror, max_frames=settings.max_frames)
     cap = Capture(settings, str(getattr(source, "name", input)), previous)
+    streamer = None
+    if settings.stream:
+        from .export.vmc import VmcStreamer
+
+        streamer = VmcStreamer(settings.stream)
     if freeze and cap.generator is not None:
         cap.generator.generate = False
         cap.generator.settings.refine_every = 0
@@ -499,6 +505,8 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
             if isinstance(item, BaseException):
                 raise item
             cap.process(item)
+            if streamer is not None and cap.generator is not None and cap._rows["found"][-1]:
+                streamer.send(cap.generator.model.names, cap._rows["weights"][-1], cap._rows["pose"][-1])
             if on_frame is not None:
                 on_frame(cap, item)
             if output is not None and time.monotonic() - last_save > settings.autosave_s:
@@ -515,11 +523,14 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
             except queue.Empty:
                 pass
         cap.stats.wall = time.perf_counter() - t_start
+    if streamer is not None:
+        streamer.close()
     cap.finish()
     session = cap.session()
     session.provenance["stats"] = {"fps": round(cap.stats.frames / cap.stats.wall, 1) if cap.stats.wall else None,
                                    "fps_by_stage": cap.stats.fps_by_stage(), "dropped": cap.stats.dropped,
-                                   "interrupted": stop.is_set()}
+                                   "interrupted": stop.is_set(),
+                                   "streamed": streamer.sent if streamer is not None else 0}
     cap.close()
     if output is not None:
         session.save(output)

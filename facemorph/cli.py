@@ -197,7 +197,8 @@ def _capture_settings(args: argparse.Namespace):
         max_shapes=args.max_shapes, neutral=str(args.neutral), filter=not args.no_filter,
         min_cutoff=args.filter_min_cutoff, beta=args.filter_beta, fov_deg=args.fov,
         keep_landmarks=args.keep_landmarks, live=args.live, autosave_s=args.autosave, threads=args.threads,
-        orientation=args.orientation, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames)
+        orientation=args.orientation, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames,
+        stream=getattr(args, "stream", None))
 
 
 class _StopOnSignal:
@@ -389,6 +390,7 @@ def _add_capture_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-landmarks", action="store_true", help="store image and metric landmarks per frame")
     p.add_argument("--live", action="store_true", help="webcam semantics: real-time arrival, drop when behind")
     p.add_argument("--autosave", type=float, default=30.0, help="autosave interval, seconds")
+    p.add_argument("--stream", help="stream every frame live over VMC/OSC: vmc://HOST:PORT (default port 39539)")
 
 
 def build_parser() -> argparse.ArgumentParser:

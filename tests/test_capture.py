@@ -241,3 +241,20 @@ def test_capture_settings_validation(tmp_path):
         capture("sample:astronaut", None, thresold_mm=1.0)
     with pytest.raises(ValueError, match="no such file"):
         capture(tmp_path / "missing.mp4", None)
+
+
+def test_capture_streams_vmc_to_a_loopback_receiver(demo_clip):
+    from pythonosc.dispatcher import Dispatcher
+    from pythonosc.osc_server import ThreadingOSCUDPServer
+
+    path, _ = demo_clip
+    applies = []
+    disp = Dispatcher()
+    disp.map("/VMC/Ext/Blend/Apply", lambda address, *a: applies.append(time.monotonic()))
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    session = capture(path, None, max_frames=90, stream=f"vmc://127.0.0.1:{server.server_address[1]}")
+    time.sleep(0.5)
+    server.shutdown()
+    streamed = session.provenance["stats"]["streamed"]
+    assert streamed > 0 and len(applies) == streamed  # every frame sent after calibration arrived

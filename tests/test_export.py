@@ -117,3 +117,52 @@ def test_cli_export(tmp_path, capsys):
     assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "objs"), "--format", "obj"]) == 0
     assert len(list((tmp_path / "objs").glob("*.obj"))) == 4
     assert main(["export", str(tmp_path / "s.npz"), "-o", str(tmp_path / "a.fbx")]) == 2
+
+
+def test_vmc_stream_loopback_receives_every_frame_in_order():
+    """A loopback receiver sees each frame's bundle: every shape value, Apply, then the head."""
+    import threading
+
+    from pythonosc.dispatcher import Dispatcher
+    from pythonosc.osc_server import ThreadingOSCUDPServer
+
+    from facemorph.export.vmc import VmcStreamer, parse_vmc_url
+
+    got: list[tuple] = []
+    lock = threading.Lock()
+
+    def handler(address, *args):
+        with lock:
+            got.append((address, *args))
+
+    disp = Dispatcher()
+    disp.set_default_handler(handler)
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
+    port = server.server_address[1]
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    s = _session()
+    streamer = VmcStreamer(f"vmc://127.0.0.1:{port}")
+    frames = [i for i in range(s.n_frames) if s.found[i]]
+    import time
+
+    for i in frames:
+        streamer.send(s.model.names, s.weights[i], s.pose[i])
+        time.sleep(0.002)
+    streamer.close()
+    deadline = time.monotonic() + 5
+    per_frame = len(s.model.names) + 2
+    while time.monotonic() < deadline and len(got) < per_frame * len(frames):
+        time.sleep(0.02)
+    server.shutdown()
+    assert streamer.dropped == 0 and len(got) == per_frame * len(frames)
+    for n, i in enumerate(frames):
+        chunk = got[n * per_frame : (n + 1) * per_frame]
+        assert [c[0] for c in chunk[:3]] == ["/VMC/Ext/Blend/Val"] * 3
+        assert [c[1] for c in chunk[:3]] == s.model.names
+        assert np.allclose([c[2] for c in chunk[:3]], s.weights[i], atol=1e-6)  # in order, frame by frame
+        assert chunk[3][0] == "/VMC/Ext/Blend/Apply" and chunk[4][:2] == ("/VMC/Ext/Bone/Pos", "Head")
+        assert chunk[4][4] == pytest.approx(-0.5)  # z in metres
+    assert parse_vmc_url("vmc://10.0.0.2:4000") == ("10.0.0.2", 4000)
+    with pytest.raises(ValueError, match="vmc://"):
+        parse_vmc_url("http://x:1")

@@ -1,0 +1,99 @@
+"""Live streaming of the performance over VMC (the Virtual Motion Capture OSC protocol).
+
+Every frame is one OSC bundle: ``/VMC/Ext/Blend/Val (name, value)`` for each shape, then
+``/VMC/Ext/Blend/Apply``, then ``/VMC/Ext/Bone/Pos ("Head", px, py, pz, qx, qy, qz, qw)`` (metres,
+face frame -> camera frame). Sending runs on its own thread behind a small queue: a slow network or
+receiver never blocks the capture; when the queue is full the oldest frame is dropped and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from urllib.parse import urlparse
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 39539
+QUEUE_FRAMES = 8
+
+
+def parse_vmc_url(url: str) -> tuple[str, int]:
+    """``vmc://HOST:PORT`` (defaults 127.0.0.1:39539) -> (host, port)."""
+    p = urlparse(url if "://" in url else f"vmc://{url}")
+    if p.scheme != "vmc":
+        raise ValueError(f"--stream: expected vmc://HOST:PORT, got {url!r}")
+    try:
+        port = p.port or DEFAULT_PORT
+    except ValueError:
+        raise ValueError(f"--stream: bad port in {url!r}") from None
+    return p.hostname or DEFAULT_HOST, port
+
+
+def frame_bundle(names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None):
+    """The OSC bundle of one frame (python-osc objects)."""
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    bundle = OscBundleBuilder(IMMEDIATELY)
+    for name, value in zip(names, np.clip(np.nan_to_num(weights), 0.0, 1.0), strict=True):
+        msg = OscMessageBuilder("/VMC/Ext/Blend/Val")
+        msg.add_arg(str(name))
+        msg.add_arg(float(value))
+        bundle.add_content(msg.build())
+    bundle.add_content(OscMessageBuilder("/VMC/Ext/Blend/Apply").build())
+    if pose is not None and np.isfinite(pose).all():
+        quat = Rotation.from_matrix(pose[:3, :3]).as_quat()
+        msg = OscMessageBuilder("/VMC/Ext/Bone/Pos")
+        msg.add_arg("Head")
+        for x in (*(pose[:3, 3] * 0.01), *quat):
+            msg.add_arg(float(x))
+        bundle.add_content(msg.build())
+    return bundle.build()
+
+
+class VmcStreamer:
+    """Sends frames to a VMC receiver from a background thread."""
+
+    def __init__(self, url: str) -> None:
+        from pythonosc.udp_client import SimpleUDPClient
+
+        self.host, self.port = parse_vmc_url(url)
+        self._client = SimpleUDPClient(self.host, self.port)
+        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self.sent = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="facemorph-vmc", daemon=True)
+        self._thread.start()
+
+    def send(self, names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None) -> None:
+        item = (list(names), np.array(weights, np.float64), None if pose is None else np.array(pose))
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            try:
+                self._queue.get_nowait()
+                self.dropped += 1
+            except queue.Empty:
+                pass
+            self._queue.put_nowait(item)
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                self._client.send(frame_bundle(*item))
+                self.sent += 1
+            except OSError as exc:  # an unreachable receiver must not stop the capture
+                log.debug("VMC send failed: %s", exc)
+
+    def close(self, timeout: float = 2.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout)
