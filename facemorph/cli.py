@@ -325,10 +325,15 @@ def cmd_export(args: argparse.Namespace) -> int:
                 times = np.arange(session.n_frames) / float(args.fps)
             write_glb(out, model, session.weights, times, session.pose, "STEP" if args.step else "LINEAR")
         written = [out]
-    elif fmt == "csv":
+    elif fmt in ("csv", "livelink"):
         if session is None:
             raise UserError(f"{args.session}: a model has no animation to write as CSV; give a session")
-        written = [write_csv(out, session)]
+        if fmt == "livelink":
+            from .export.livelink import write_livelink_csv
+
+            written = [write_livelink_csv(out, session, args.fps)]
+        else:
+            written = [write_csv(out, session)]
     else:
         written = write_obj_shapes(out, model)
     summary = {"format": fmt, "written": [str(p) for p in written], "blendshapes": model.n_shapes,
@@ -451,7 +456,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="a session or model to GLB (glTF 2.0), CSV or OBJ")
     p.add_argument("session", help="SESSION.npz or MODEL.npz")
     p.add_argument("-o", "--output", required=True, help="OUT.glb, OUT.csv, or a folder with --format obj")
-    p.add_argument("--format", choices=("glb", "csv", "obj"), help="default: from the output's suffix")
+    p.add_argument("--format", choices=("glb", "csv", "obj", "livelink"),
+                   help="default: from the output's suffix; livelink: Live Link Face CSV (ARKit-named shapes)")
     p.add_argument("--shapes-only", action="store_true", help="GLB without the animation")
     p.add_argument("--fps", type=float, help="resample times to this rate (default: the session's timestamps)")
     p.add_argument("--step", action="store_true", help="STEP interpolation instead of LINEAR")

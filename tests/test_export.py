@@ -166,3 +166,31 @@ def test_vmc_stream_loopback_receives_every_frame_in_order():
     assert parse_vmc_url("vmc://10.0.0.2:4000") == ("10.0.0.2", 4000)
     with pytest.raises(ValueError, match="vmc://"):
         parse_vmc_url("http://x:1")
+
+
+def test_livelink_csv_has_epics_63_columns_and_matches_names(tmp_path):
+    from facemorph.export.livelink import ARKIT_52, HEADER, canonical_name, write_livelink_csv
+
+    assert len(HEADER) == 63 and len(ARKIT_52) == 52
+    assert canonical_name("eyeBlink_L") == canonical_name("EyeBlinkLeft") == "eyeblinkleft"
+    s = _session()
+    with pytest.raises(ValueError, match="ARKit"):
+        write_livelink_csv(tmp_path / "no.csv", s)
+    # an ARKit rig as ICT names its shapes: _L/_R suffixes, browInnerUp split in two
+    names = ["jawOpen", "eyeBlink_L", "eyeBlink_R", "browInnerUp_L", "browInnerUp_R", "mouthSmile_L",
+             "mouthSmile_R", "mouthFunnel", "mouthPucker", "cheekPuff_L", "cheekPuff_R", "noseSneer_L"]
+    k = len(names)
+    from dataclasses import replace
+
+    model = replace(s.model, deltas=np.zeros((k, 468, 3)), names=names, shape_group=np.zeros(k, np.int64))
+    weights = np.tile(np.linspace(0.05, 0.6, k, dtype=np.float32), (s.n_frames, 1))
+    weights[~s.found] = np.nan
+    arkit = replace(s, model=model, weights=weights)
+    rows = list(csv.reader(write_livelink_csv(tmp_path / "ll.csv", arkit, fps=30).open()))
+    assert tuple(rows[0]) == HEADER and all(len(r) == 63 for r in rows)
+    col = {n: i for i, n in enumerate(HEADER)}
+    assert float(rows[1][col["JawOpen"]]) == pytest.approx(weights[0, 0], abs=1e-6)
+    assert float(rows[1][col["EyeBlinkRight"]]) == pytest.approx(weights[0, 2], abs=1e-6)
+    assert float(rows[1][col["BrowInnerUp"]]) == pytest.approx(weights[0, 3:5].mean(), abs=1e-6)
+    assert float(rows[1][col["TongueOut"]]) == 0.0
+    assert rows[2][0] == "00:00:00:01.000"

@@ -1,0 +1,89 @@
+"""Live Link Face CSV: Epic's 63 columns (timecode, count, 52 ARKit blendshapes, head and eyes).
+
+Written when the shapes carry ARKit names, for example after retargeting onto an ARKit rig such as
+ICT-FaceKit. Names match case-insensitively, with ``_L``/``_R`` accepted for ``Left``/``Right``;
+where a rig splits an ARKit shape in two (ICT's ``browInnerUp_L``/``_R``, ``cheekPuff_L``/``_R``)
+the halves are averaged. Head yaw, pitch and roll are radians; the eye columns are 0 (no gaze yet).
+"""
+
+from __future__ import annotations
+
+import csv as _csv
+import re
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..files import atomic_write
+from .animation import pose_tracks, weight_track
+
+ARKIT_52 = (
+    "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
+    "EyeWideLeft", "EyeBlinkRight", "EyeLookDownRight", "EyeLookInRight", "EyeLookOutRight", "EyeLookUpRight",
+    "EyeSquintRight", "EyeWideRight", "JawForward", "JawRight", "JawLeft", "JawOpen", "MouthClose", "MouthFunnel",
+    "MouthPucker", "MouthRight", "MouthLeft", "MouthSmileLeft", "MouthSmileRight", "MouthFrownLeft",
+    "MouthFrownRight", "MouthDimpleLeft", "MouthDimpleRight", "MouthStretchLeft", "MouthStretchRight",
+    "MouthRollLower", "MouthRollUpper", "MouthShrugLower", "MouthShrugUpper", "MouthPressLeft", "MouthPressRight",
+    "MouthLowerDownLeft", "MouthLowerDownRight", "MouthUpperUpLeft", "MouthUpperUpRight", "BrowDownLeft",
+    "BrowDownRight", "BrowInnerUp", "BrowOuterUpLeft", "BrowOuterUpRight", "CheekPuff", "CheekSquintLeft",
+    "CheekSquintRight", "NoseSneerLeft", "NoseSneerRight", "TongueOut",
+)
+EXTRA = ("HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw",
+         "RightEyePitch", "RightEyeRoll")
+HEADER = ("Timecode", "BlendShapeCount", *ARKIT_52, *EXTRA)
+#: Fewer matching names than this and the shapes are not an ARKit rig.
+MIN_MATCHES = 10
+
+
+def canonical_name(name: str) -> str:
+    """``eyeBlink_L`` / ``EyeBlinkLeft`` / ``eyeblink_left`` -> ``eyeblinkleft``."""
+    n = name.strip()
+    n = re.sub(r"[_\-. ]?(L|l)$", "Left", n) if re.search(r"[_\-. ](L|l)$", n) else n
+    n = re.sub(r"[_\-. ]?(R|r)$", "Right", n) if re.search(r"[_\-. ](R|r)$", n) else n
+    return re.sub(r"[^a-z0-9]", "", n.lower())
+
+
+def arkit_columns(names: list[str]) -> dict[int, list[int]]:
+    """ARKit column index -> the shape indices that drive it (averaged)."""
+    lookup: dict[str, list[int]] = {}
+    for i, name in enumerate(names):
+        key = canonical_name(name)
+        lookup.setdefault(key, []).append(i)
+        for half in ("left", "right"):  # a split shape (browInnerUp_L) also drives the unsplit column
+            if key.endswith(half):
+                lookup.setdefault(key[: -len(half)] + "@split", []).append(i)
+    out: dict[int, list[int]] = {}
+    for j, arkit in enumerate(ARKIT_52):
+        key = canonical_name(arkit)
+        if key in lookup:
+            out[j] = lookup[key]
+        elif key + "@split" in lookup:
+            out[j] = lookup[key + "@split"]
+    return out
+
+
+def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> Path:
+    """Write the session as a Live Link Face CSV; ``ValueError`` when the shapes are not ARKit-named."""
+    columns = arkit_columns(session.model.names)
+    if len(columns) < MIN_MATCHES:
+        raise ValueError(f"shapes: only {len(columns)} of the 52 ARKit names found in the model; Live Link "
+                         "Face CSV needs ARKit-named shapes (retarget onto an ARKit rig first)")
+    w = weight_track(session.weights)
+    quat, _ = pose_tracks(session.pose)
+    ypr = Rotation.from_quat(quat).as_euler("YXZ")  # yaw about +y, pitch about +x, roll about +z
+    if fps is None:
+        dt = np.diff(session.timestamps)
+        fps = float(1.0 / np.median(dt)) if len(dt) else 30.0
+    path = Path(path)
+    with atomic_write(path, "w") as fh:
+        out = _csv.writer(fh, lineterminator="\n")
+        out.writerow(HEADER)
+        for i in range(session.n_frames):
+            t = float(session.timestamps[i] - session.timestamps[0])
+            frame = t * fps
+            hh, mm, ss = int(t // 3600), int(t % 3600 // 60), int(t % 60)
+            code = f"{hh:02d}:{mm:02d}:{ss:02d}:{int(frame % fps):02d}.{int(round((frame % 1) * 1000)) % 1000:03d}"
+            values = [float(np.mean(w[i, columns[j]])) if j in columns else 0.0 for j in range(52)]
+            out.writerow([code, 61, *(f"{v:.6f}" for v in values), *(f"{a:.6f}" for a in ypr[i]), *(["0.000000"] * 6)])
+    return path
