@@ -313,9 +313,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     data = load_npz(args.session)
     session = Session.load(args.session) if "session_format" in data else None
     model = session.model if session is not None else BlendshapeModel.load(args.session)
-    fmt = args.format or {".glb": "glb", ".csv": "csv"}.get(out.suffix.lower())
+    fmt = args.format or {".glb": "glb", ".csv": "csv", ".usd": "usd", ".usda": "usd"}.get(out.suffix.lower())
     if fmt is None:
-        raise UserError(f"{out}: give an output ending in .glb or .csv, or --format obj with a folder")
+        raise UserError(f"{out}: give an output ending in .glb, .csv, .usd or .usda, or --format obj with a folder")
     if fmt == "glb":
         if session is None or args.shapes_only:
             write_glb(out, model)
@@ -334,6 +334,12 @@ def cmd_export(args: argparse.Namespace) -> int:
             written = [write_livelink_csv(out, session, args.fps)]
         else:
             written = [write_csv(out, session)]
+    elif fmt == "usd":
+        if session is None:
+            raise UserError(f"{args.session}: USD export takes a session (the animation)")
+        from .export.usd import write_usd
+
+        written = [write_usd(out, session, args.fps)]
     else:
         written = write_obj_shapes(out, model)
     summary = {"format": fmt, "written": [str(p) for p in written], "blendshapes": model.n_shapes,
@@ -456,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="a session or model to GLB (glTF 2.0), CSV or OBJ")
     p.add_argument("session", help="SESSION.npz or MODEL.npz")
     p.add_argument("-o", "--output", required=True, help="OUT.glb, OUT.csv, or a folder with --format obj")
-    p.add_argument("--format", choices=("glb", "csv", "obj", "livelink"),
+    p.add_argument("--format", choices=("glb", "csv", "obj", "livelink", "usd"),
                    help="default: from the output's suffix; livelink: Live Link Face CSV (ARKit-named shapes)")
     p.add_argument("--shapes-only", action="store_true", help="GLB without the animation")
     p.add_argument("--fps", type=float, help="resample times to this rate (default: the session's timestamps)")

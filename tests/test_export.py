@@ -194,3 +194,26 @@ def test_livelink_csv_has_epics_63_columns_and_matches_names(tmp_path):
     assert float(rows[1][col["BrowInnerUp"]]) == pytest.approx(weights[0, 3:5].mean(), abs=1e-6)
     assert float(rows[1][col["TongueOut"]]) == 0.0
     assert rows[2][0] == "00:00:00:01.000"
+
+
+def test_usd_round_trip_through_usdskel(tmp_path):
+    from pxr import Usd, UsdSkel
+
+    from facemorph.export.usd import write_usd
+
+    s = _session()
+    path = write_usd(tmp_path / "take.usda", s, fps=30.0)
+    stage = Usd.Stage.Open(str(path))
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root(stage.GetPrimAtPath("/Face"))
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    skel_query = cache.GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/Face/Skeleton")))
+    anim_query = skel_query.GetAnimQuery()
+    assert list(anim_query.GetBlendShapeOrder()) == s.model.names
+    for i in (0, 5, 11, 30):
+        got = np.array(anim_query.ComputeBlendShapeWeights(i))
+        want = s.weights[i] if s.found[i] else s.weights[9]  # gaps hold
+        assert np.allclose(got, want, atol=1e-6)
+    binding = cache.ComputeSkelBinding(root, UsdSkel.Skeleton(stage.GetPrimAtPath("/Face/Skeleton")),
+                                       Usd.PrimDefaultPredicate)
+    assert len(binding.GetSkinningTargets()) == 1

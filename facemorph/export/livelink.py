@@ -83,7 +83,7 @@ def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> P
             t = float(session.timestamps[i] - session.timestamps[0])
             frame = t * fps
             hh, mm, ss = int(t // 3600), int(t % 3600 // 60), int(t % 60)
-            code = f"{hh:02d}:{mm:02d}:{ss:02d}:{int(frame % fps):02d}.{int(round((frame % 1) * 1000)) % 1000:03d}"
+            code = f"{hh:02d}:{mm:02d}:{ss:02d}:{int(frame % fps):02d}.{round((frame % 1) * 1000) % 1000:03d}"
             values = [float(np.mean(w[i, columns[j]])) if j in columns else 0.0 for j in range(52)]
             out.writerow([code, 61, *(f"{v:.6f}" for v in values), *(f"{a:.6f}" for a in ypr[i]), *(["0.000000"] * 6)])
     return path

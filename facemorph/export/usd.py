@@ -1,0 +1,85 @@
+"""USD export through usd-core: a UsdSkel rig with BlendShape prims and a SkelAnimation.
+
+``/Face`` is a SkelRoot holding ``Skeleton`` (one joint, ``head``, animated with the head pose),
+``Mesh`` (the neutral, cm -> metres via ``metersPerUnit = 0.01``, Y up) bound to it, one
+``UsdSkel.BlendShape`` per shape (offsets = the effective deltas), and ``Anim``, a SkelAnimation
+with time-sampled ``blendShapeWeights`` (gaps held, in [0, 1]) and the head's rotation and
+translation. Time codes are frames at ``timeCodesPerSecond`` = the session's rate.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .animation import pose_tracks, weight_track
+
+
+def _token(name: str) -> str:
+    safe = "".join(c if c.isalnum() or c == "_" else "_" for c in name)
+    return safe if safe and not safe[0].isdigit() else f"s_{safe}"
+
+
+def write_usd(path: str | Path, session, fps: float | None = None) -> Path:
+    """Write ``.usda`` or ``.usd`` (written to a temp file, then renamed)."""
+    import os
+    import tempfile
+
+    from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
+
+    model = session.model
+    path = Path(path)
+    if fps is None:
+        dt = np.diff(session.timestamps)
+        fps = float(1.0 / np.median(dt)) if len(dt) else 30.0
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    stage = Usd.Stage.CreateNew(tmp)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 0.01)  # facemorph works in cm
+    stage.SetTimeCodesPerSecond(fps)
+    stage.SetStartTimeCode(0)
+    stage.SetEndTimeCode(max(session.n_frames - 1, 0))
+    root = UsdSkel.Root.Define(stage, "/Face")
+    stage.SetDefaultPrim(root.GetPrim())
+    skel = UsdSkel.Skeleton.Define(stage, "/Face/Skeleton")
+    skel.CreateJointsAttr(["head"])
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray([Gf.Matrix4d(1.0)]))
+    mesh = UsdGeom.Mesh.Define(stage, "/Face/Mesh")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(model.neutral.astype(np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(model.faces)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(model.faces.reshape(-1).tolist()))
+    mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    binding.CreateJointIndicesPrimvar(True, 1).Set(Vt.IntArray([0]))
+    binding.CreateJointWeightsPrimvar(True, 1).Set(Vt.FloatArray([1.0]))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+    tokens = [_token(n) for n in model.names]
+    targets = []
+    for tok, delta in zip(tokens, model.effective_deltas(), strict=True):
+        shape = UsdSkel.BlendShape.Define(stage, f"/Face/Mesh/{tok}")
+        shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(delta.astype(np.float32)))
+        targets.append(shape.GetPath())
+    binding.CreateBlendShapesAttr(tokens)
+    binding.CreateBlendShapeTargetsRel().SetTargets(targets)
+    anim = UsdSkel.Animation.Define(stage, "/Face/Anim")
+    anim.CreateJointsAttr(["head"])
+    anim.CreateBlendShapesAttr(tokens)
+    weights = weight_track(session.weights) if model.n_shapes else np.zeros((session.n_frames, 0))
+    quat, trans = pose_tracks(session.pose)
+    w_attr, r_attr = anim.CreateBlendShapeWeightsAttr(), anim.CreateRotationsAttr()
+    t_attr, s_attr = anim.CreateTranslationsAttr(), anim.CreateScalesAttr()
+    s_attr.Set(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)]))
+    for i in range(session.n_frames):
+        w_attr.Set(Vt.FloatArray([float(x) for x in weights[i]]), i)
+        x, y, z, w = quat[i]
+        r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z))]), i)
+        t_attr.Set(Vt.Vec3fArray([Gf.Vec3f(*(float(v) for v in trans[i]))]), i)
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    stage.GetRootLayer().Save()
+    del stage
+    os.replace(tmp, path)
+    return path
