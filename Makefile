@@ -9,7 +9,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.facemorph-installed
 DEMO_DIR ?= facemorph-demo
 
-.PHONY: demo test setup system-packages models node-tools lint clean-venv
+.PHONY: demo test setup system-packages models node-tools blender lint clean-venv
 
 demo: setup
 	$(BIN)/facemorph demo -o $(DEMO_DIR)
@@ -17,7 +17,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest
 
-setup: system-packages $(STAMP) models node-tools
+setup: system-packages $(STAMP) models node-tools blender
 
 system-packages:
 	@bash scripts/install_system_packages.sh
@@ -41,6 +41,18 @@ node-tools: tools/node_modules/gltf-validator/package.json
 
 tools/node_modules/gltf-validator/package.json: tools/package.json
 	cd tools && npm install --no-audit --no-fund --no-package-lock --silent
+
+# Blender as a Python module, for the export test that imports a GLB in Blender. bpy 5.0 needs
+# Python 3.11 and numpy < 2 (it clashes with the main venv's OpenCV), so it gets a venv of its own.
+BLENDER_VENV := .venv-blender
+BLENDER_PY ?= $(shell command -v python3.11 || command -v python3)
+blender: $(BLENDER_VENV)/.installed
+
+$(BLENDER_VENV)/.installed:
+	$(BLENDER_PY) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(BLENDER_VENV)/bin/python -m pip install --quiet "bpy==5.0.*" "numpy<2"
+	@touch $@
 
 lint: setup
 	$(BIN)/ruff check .

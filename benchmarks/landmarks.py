@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     if data is None:
         return 0
     py = mediapipe_python()
-    rows, per_clip = [], {}
+    rows = []
     for clip in sorted((data / "videos").glob("*.mp4")):
         frames = np.stack([f.image for f in open_source(clip, max_frames=args.max_frames)])
         with tempfile.TemporaryDirectory() as tmp:
@@ -85,7 +85,6 @@ def main(argv=None) -> int:
                    "NME p95 %": round(100 * float(np.quantile(err[ok], 0.95)), 2) if ok.any() else "n/a",
                    "faces fm/mp": f"{int(np.isfinite(lm[:, 0, 0]).sum())}/{int(np.isfinite(mp_lm[:, 0, 0]).sum())}"}
             rows.append(row)
-        per_clip[clip.name] = rows[-2:]
     cols = ["clip", "frames", "size", "facemorph threads", "facemorph fps", "mediapipe fps", "ratio",
             "NME median %", "NME p95 %", "faces fm/mp"]
     print(table(rows, cols))

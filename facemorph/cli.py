@@ -313,9 +313,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     data = load_npz(args.session)
     session = Session.load(args.session) if "session_format" in data else None
     model = session.model if session is not None else BlendshapeModel.load(args.session)
-    fmt = args.format or {".glb": "glb", ".csv": "csv", ".usd": "usd", ".usda": "usd"}.get(out.suffix.lower())
+    suffixes = {".glb": "glb", ".gltf": "glb", ".csv": "csv", ".usd": "usd", ".usda": "usd"}
+    fmt = args.format or suffixes.get(out.suffix.lower())
     if fmt is None:
-        raise UserError(f"{out}: give an output ending in .glb, .csv, .usd or .usda, or --format obj with a folder")
+        raise UserError(f"{out}: give an output ending in .glb, .gltf, .csv, .usd or .usda, "
+                        "or --format obj with a folder")
     if fmt == "glb":
         if session is None or args.shapes_only:
             write_glb(out, model)

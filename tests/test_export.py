@@ -77,6 +77,15 @@ def test_glb_validates_and_round_trips(tmp_path):
     assert np.allclose(Rotation.from_quat(back["rotation"][ok]).as_matrix(), s.pose[ok, :3, :3], atol=1e-5)
 
 
+def test_gltf_json_validates_and_reads_back(tmp_path):
+    s = _session()
+    path = write_glb(tmp_path / "take.gltf", s.model, s.weights, s.timestamps, s.pose)
+    assert path.read_text().lstrip().startswith("{")
+    report = validate(path)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    assert np.allclose(read_glb(path)["weights"][s.found], s.weights[s.found], atol=1e-6)
+
+
 def test_shapes_only_glb_validates(tmp_path):
     s = _session()
     report = validate(write_glb(tmp_path / "shapes.glb", s.model))

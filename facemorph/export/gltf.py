@@ -106,17 +106,24 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     gltf.buffers.append(g.Buffer(byteLength=len(blob.data)))
     gltf.set_binary_blob(bytes(blob.data))
     path = Path(path)
+    if path.suffix.lower() == ".gltf":  # JSON with the buffer embedded as a data URI
+        gltf.convert_buffers(g.BufferFormat.DATAURI)
+        with atomic_write(path, "w") as fh:
+            fh.write(gltf.gltf_to_json())
+        return path
     with atomic_write(path) as fh:
         fh.write(b"".join(gltf.save_to_bytes()))
     return path
 
 
 def read_glb(path: str | Path) -> dict[str, NDArray]:
-    """Arrays back from a GLB written by :func:`write_glb` (cm): neutral, deltas, faces, names, times,
-    weights, rotation (x, y, z, w), translation."""
+    """Arrays back from a GLB (or .gltf) written by :func:`write_glb` (cm): neutral, deltas, faces,
+    names, times, weights, rotation (x, y, z, w), translation."""
     import pygltflib as g
 
     gltf = g.GLTF2().load(str(path))
+    if gltf.binary_blob() is None:
+        gltf.convert_buffers(g.BufferFormat.BINARYBLOB)
     blob = gltf.binary_blob()
     dtypes = {g.FLOAT: np.float32, g.UNSIGNED_INT: np.uint32, g.UNSIGNED_SHORT: np.uint16}
     sizes = {g.SCALAR: 1, g.VEC3: 3, g.VEC4: 4}

@@ -1,0 +1,39 @@
+"""Import a facemorph GLB in Blender (bpy) and report what Blender sees, as JSON on stdout.
+
+Runs inside the Blender venv (bpy from PyPI): python tools/blender_check.py FILE.glb FPS FRAME [FRAME ...]
+Reports the shape-key names (without "Basis"), each key's value at the given scene frames, and the
+head empty's world rotation matrix (Blender axes: Z up) at those frames.
+"""
+
+import json
+import sys
+
+import bpy
+
+
+def main() -> int:
+    path, fps = sys.argv[1], float(sys.argv[2])
+    frames = [int(f) for f in sys.argv[3:]]
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps = round(fps)  # the importer maps glTF seconds to frames with this
+    scene.render.fps_base = scene.render.fps / fps
+    bpy.ops.import_scene.gltf(filepath=path)
+    meshes = [o for o in scene.objects if o.type == "MESH"]
+    head = next((o for o in scene.objects if o.name.startswith("head")), None)
+    mesh = meshes[0]
+    keys = mesh.data.shape_keys.key_blocks if mesh.data.shape_keys else []
+    names = [k.name for k in keys][1:]
+    values, rotations = [], []
+    for f in frames:
+        scene.frame_set(f)
+        values.append([keys[n].value for n in names])
+        m = head.matrix_world.to_3x3() if head is not None else None
+        rotations.append([list(row) for row in m] if m is not None else None)
+    print("FACEMORPH_JSON " + json.dumps({"names": names, "values": values, "rotations": rotations,
+                                          "meshes": len(meshes), "head": head.name if head else None}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
