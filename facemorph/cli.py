@@ -266,7 +266,6 @@ def _fit_session(args: argparse.Namespace) -> int:
     settings = _capture_settings(args)
     settings.neutral = str(args.model)
     settings.max_shapes = base.model.n_shapes
-    from .capture import Capture, capture  # noqa: F401  (frozen model through a resumed, non-growing take)
 
     frozen = Session(model=base.model, timestamps=np.zeros(0), found=np.zeros(0, bool),
                      weights=np.zeros((0, base.model.n_shapes), np.float32), pose=np.zeros((0, 4, 4)),
