@@ -40,7 +40,7 @@ def mediapipe_python() -> Path:
 
 
 def run_facemorph(frames: np.ndarray, threads: int) -> tuple[np.ndarray, float]:
-    tracker = FaceTracker(threads=threads)
+    tracker = FaceTracker(threads=threads, flush_denormals=True)  # as the capture runs it
     tracker(frames[0])  # session warm-up, not timed
     tracker.reset()
     out = np.empty((len(frames), 468, 3), np.float32)

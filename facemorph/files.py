@@ -64,3 +64,15 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: not a readable npz file ({exc})") from None
     except Exception as exc:  # zipfile.BadZipFile and friends: corrupt archives
         raise ValueError(f"{path}: corrupt npz file ({type(exc).__name__}: {exc})") from None
+
+
+def scalar_int(data: Mapping[str, Any], key: str, source: str, default: int | None = None) -> int:
+    """``data[key]`` as an int, or ``ValueError`` naming ``source`` when it is not one integer."""
+    if key not in data:
+        if default is None:
+            raise ValueError(f"{source}: missing {key!r}")
+        return default
+    value = np.asarray(data[key])
+    if value.size != 1 or not np.issubdtype(value.dtype, np.number) or not np.isfinite(value).all():
+        raise ValueError(f"{source}: {key}: expected one integer, got {value.dtype} of shape {value.shape}")
+    return int(value.reshape(()))

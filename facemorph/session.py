@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .blendshapes.model import BlendshapeModel
-from .files import load_npz, save_npz
+from .files import load_npz, save_npz, scalar_int
 
 SESSION_FORMAT_VERSION = 1
 PER_FRAME = ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm", "sse_cm2", "group_rms_mm")
@@ -126,7 +126,7 @@ class Session:
         data = load_npz(path)
         if "session_format" not in data:
             raise ValueError(f"{path}: not a facemorph session (no 'session_format')")
-        version = int(data["session_format"])
+        version = scalar_int(data, "session_format", str(path))
         if version > SESSION_FORMAT_VERSION:
             raise ValueError(f"{path}: session format {version} is newer than this facemorph reads "
                              f"({SESSION_FORMAT_VERSION}); upgrade facemorph")

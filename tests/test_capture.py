@@ -258,3 +258,10 @@ def test_capture_streams_vmc_to_a_loopback_receiver(demo_clip):
     server.shutdown()
     streamed = session.provenance["stats"]["streamed"]
     assert streamed > 0 and len(applies) == streamed  # every frame sent after calibration arrived
+
+
+def test_capture_leaves_the_callers_floating_point_state_alone():
+    # the landmark thread flushes denormals (faster networks); the caller's thread must not
+    tiny = np.finfo(np.float64).tiny
+    capture("sample:astronaut", None)
+    assert tiny / 4 > 0

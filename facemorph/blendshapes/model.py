@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..files import load_npz, save_npz
+from ..files import load_npz, save_npz, scalar_int
 from ..validation import as_array, check_faces, check_shape, check_vertices
 
 #: Version of the model npz layout, stored as ``format_version``.
@@ -136,24 +136,27 @@ class BlendshapeModel:
 
     @classmethod
     def from_arrays(cls, data: dict[str, NDArray], source: str = "model") -> BlendshapeModel:
-        version = int(data.get("format_version", MODEL_FORMAT_VERSION))
+        version = scalar_int(data, "format_version", source, MODEL_FORMAT_VERSION)
         if version > MODEL_FORMAT_VERSION:
             raise ValueError(f"{source}: model format {version} is newer than this facemorph reads "
                              f"({MODEL_FORMAT_VERSION}); upgrade facemorph")
         missing = [k for k in ("neutral", "faces") if k not in data]
         if missing:
             raise ValueError(f"{source}: missing arrays {missing}")
-        n = len(np.asarray(data["neutral"]))
-        gw = data.get("group_weights", np.ones((1, n)))
-        names = data.get("names", np.array([], np.str_))
-        group_names = data.get("group_names", np.array([f"group{i}" for i in range(len(np.atleast_2d(gw)))]))
-        deltas = data.get("deltas", np.zeros((0, n, 3)))
-        sg = data.get("shape_group", np.zeros(len(deltas), np.int64))
+        neutral = np.asarray(data["neutral"])
+        if neutral.ndim != 2 or neutral.shape[1:] != (3,):
+            raise ValueError(f"{source}: neutral: expected shape (n, 3), got {neutral.shape}")
+        n = len(neutral)
         try:
+            gw = data.get("group_weights", np.ones((1, n)))
+            names = data.get("names", np.array([], np.str_))
+            group_names = data.get("group_names", np.array([f"group{i}" for i in range(len(np.atleast_2d(gw)))]))
+            deltas = data.get("deltas", np.zeros((0, n, 3)))
+            sg = data.get("shape_group", np.zeros(len(np.atleast_1d(deltas)), np.int64))
             return cls(neutral=data["neutral"], faces=data["faces"], group_weights=gw,
                        group_names=[str(x) for x in np.atleast_1d(group_names)], deltas=deltas,
                        names=[str(x) for x in np.atleast_1d(names)], shape_group=sg)
-        except ValueError as exc:
+        except (ValueError, TypeError) as exc:
             raise ValueError(f"{source}: {exc}") from None
 
     @classmethod

@@ -122,8 +122,9 @@ class FaceDetector:
         onnxruntime intra-op threads.
     """
 
-    def __init__(self, min_score: float = MIN_SCORE, threads: int = 1, model_folder=None) -> None:
-        self.net = DetectorNet(model_folder, threads)
+    def __init__(self, min_score: float = MIN_SCORE, threads: int = 1, model_folder=None,
+                 flush_denormals: bool = False) -> None:
+        self.net = DetectorNet(model_folder, threads, flush_denormals)
         self.anchors = ssd_anchors()
         self.min_score = min_score
         self._buffer = np.zeros((DETECTOR_SIZE, DETECTOR_SIZE, 3), np.uint8)

@@ -23,11 +23,14 @@ IRIS_SIZE = 64
 NUM_LANDMARKS = 468
 
 
-def make_session(path: Path, threads: int = 1):  # -> onnxruntime.InferenceSession
+def make_session(path: Path, threads: int = 1, flush_denormals: bool = False):  # -> InferenceSession
     """One CPU session with deliberate thread counts.
 
     ``threads`` intra-op threads (default 1: the other core decodes video and fits blendshapes);
-    sequential execution, since these are chain-like convolutional graphs; denormals flushed to zero.
+    sequential execution, since these are chain-like convolutional graphs. ``flush_denormals`` makes
+    onnxruntime set flush-to-zero/denormals-are-zero on the threads that run the network (~9% faster
+    here): that processor state stays on the calling thread, so it is off by default and the capture
+    turns it on for its own landmark thread.
     """
     import onnxruntime as ort
 
@@ -37,9 +40,10 @@ def make_session(path: Path, threads: int = 1):  # -> onnxruntime.InferenceSessi
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
-    # flush denormals to zero: PRelu tails produce them, and they cost ~9% of the landmark network's
-    # time; outputs stay within 1e-4 px of the TFLite interpreter (tests/test_models.py)
-    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    if flush_denormals:
+        # PRelu tails produce denormals, which cost ~9% of the landmark network's time; outputs stay
+        # within 1e-4 px of the TFLite interpreter either way (tests/test_models.py)
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
@@ -51,8 +55,8 @@ class _Network:
     scale: float
     offset: float
 
-    def __init__(self, model_folder: Path | None = None, threads: int = 1) -> None:
-        self.session = make_session(models.require_model(self.name, folder=model_folder), threads)
+    def __init__(self, model_folder: Path | None = None, threads: int = 1, flush_denormals: bool = False) -> None:
+        self.session = make_session(models.require_model(self.name, folder=model_folder), threads, flush_denormals)
         self.input_name = self.session.get_inputs()[0].name
         self.output_names = [o.name for o in self.session.get_outputs()]
         self._input = np.zeros((1, 3, self.size, self.size), np.float32)

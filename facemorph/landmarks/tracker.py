@@ -94,11 +94,14 @@ class FaceTracker:
         image turned by 90, 180 and 270 degrees.
     threads
         onnxruntime intra-op threads per network.
+    flush_denormals
+        Faster networks (~9%), but onnxruntime then leaves flush-to-zero set on the calling thread:
+        use it on a thread of its own (the capture does).
     """
 
     def __init__(self, max_faces: int = 1, min_presence: float = MIN_PRESENCE,
                  min_detection: float = MIN_SCORE, orientation: str = "none", threads: int = 1,
-                 model_folder=None) -> None:
+                 model_folder=None, flush_denormals: bool = False) -> None:
         if max_faces < 1:
             raise ValueError(f"max_faces: expected >= 1, got {max_faces}")
         if orientation not in ORIENTATIONS:
@@ -106,8 +109,8 @@ class FaceTracker:
         self.max_faces = int(max_faces)
         self.min_presence = float(min_presence)
         self.orientation = orientation
-        self.detector = FaceDetector(min_detection, threads, model_folder)
-        self.mesh = LandmarkNet(model_folder, threads)
+        self.detector = FaceDetector(min_detection, threads, model_folder, flush_denormals)
+        self.mesh = LandmarkNet(model_folder, threads, flush_denormals)
         self._crop = np.zeros((LANDMARK_SIZE, LANDMARK_SIZE, 3), np.uint8)
         self._rois: list[Roi | None] = [None] * self.max_faces
         self._last_centre: list[NDArray[np.float64] | None] = [None] * self.max_faces
