@@ -134,7 +134,6 @@ def _producer(source: FrameSource, make_tracker, out: queue.Queue, stop: threadi
         pending: list[Frame] = []
         lock = threading.Lock()
         done = threading.Event()
-        t_decode = [0.0]
 
         def reader() -> None:
             # live: read at the source's real rate into a one-frame slot
@@ -160,7 +159,6 @@ def _producer(source: FrameSource, make_tracker, out: queue.Queue, stop: threadi
 
         if live:
             threading.Thread(target=reader, name="facemorph-source", daemon=True).start()
-        index = 0
         while not stop.is_set():
             t0 = time.perf_counter()
             if live:
@@ -180,13 +178,11 @@ def _producer(source: FrameSource, make_tracker, out: queue.Queue, stop: threadi
                 if fr is None:
                     break
             t1 = time.perf_counter()
-            t_decode[0] += t1 - t0
             if fr.index < skip:
                 continue
             result = tracker(fr.image, fr.timestamp)
             t2 = time.perf_counter()
             out.put(_Item(fr, result.landmarks, t1 - t0, t2 - t1))
-            index += 1
         out.put(None)
     except BaseException as exc:  # handed to the consumer, which re-raises it
         out.put(exc)

@@ -68,6 +68,7 @@ def _make_tracker(args: argparse.Namespace):
 
 def run_landmarks(input_spec: str, output: Path, preview: Path | None, args: argparse.Namespace) -> dict[str, Any]:
     """The landmarks job: track, optionally add metric geometry, save, and return the summary."""
+    from .canonical import load_canonical_face
     from .files import save_npz
     from .landmarks import track_landmarks
     from .preview import VideoWriter, draw_landmarks, mesh_edges
@@ -75,13 +76,7 @@ def run_landmarks(input_spec: str, output: Path, preview: Path | None, args: arg
 
     source = open_source(input_spec, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames)
     tracker = _make_tracker(args)
-    edges = None
-    try:
-        from .canonical import load_canonical_face
-
-        edges = mesh_edges(load_canonical_face().faces)
-    except (ImportError, ValueError):
-        edges = None
+    edges = mesh_edges(load_canonical_face().faces) if preview is not None else None
     writer: list[VideoWriter] = []
     bar = _progress(source.frame_count, "landmarks")
 

@@ -245,7 +245,7 @@ class AutoGenerator:
             rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge * self.model.deltas.transpose(1, 0, 2)
             deltas = np.linalg.solve(g, rhs).transpose(1, 0, 2)
             prev = self.solver.prev
-            self._install(replace_deltas(self.model, deltas))
+            self._install(self.model.with_deltas(deltas))
             self.solver.prev = prev
         self.refinements += 1
 
@@ -332,7 +332,7 @@ class AutoGenerator:
         deltas = self.model.deltas.copy()
         deltas[sat[j]] += missed
         prev = self.solver.prev
-        self._install(replace_deltas(self.model, deltas))
+        self._install(self.model.with_deltas(deltas))
         self.solver.prev = prev
         self.extended += 1
         return True
@@ -350,12 +350,6 @@ class AutoGenerator:
         fit = _collect(self, frames, grow=True)
         self.finish()
         return fit
-
-
-def replace_deltas(model: BlendshapeModel, deltas: NDArray[np.float64]) -> BlendshapeModel:
-    from dataclasses import replace
-
-    return replace(model, deltas=deltas)
 
 
 def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> SequenceFit:

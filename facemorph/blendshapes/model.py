@@ -115,6 +115,10 @@ class BlendshapeModel:
         return replace(self, deltas=np.concatenate([self.deltas, d[None]]), names=[*self.names, str(name)],
                        shape_group=np.append(self.shape_group, int(group)))
 
+    def with_deltas(self, deltas: ArrayLike) -> BlendshapeModel:
+        """A new model with every delta replaced (same names and groups), e.g. after refinement."""
+        return replace(self, deltas=deltas)
+
     def without_shapes(self, indices: ArrayLike) -> BlendshapeModel:
         """A new model with the given shapes removed."""
         keep = np.setdiff1d(np.arange(self.n_shapes), as_array("indices", indices, np.int64))
