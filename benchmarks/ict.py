@@ -43,10 +43,9 @@ def load_ict(shared: Path) -> IctRig:
     return IctRig(neutral, names, deltas, faces, np.asarray(meta["idx_to_landmark_verts"], np.int64))
 
 
-def canonical_correspondences(rig: IctRig, iters: int = 30) -> np.ndarray:
-    """(468,) ICT vertex index for each canonical-face vertex."""
-    face = load_canonical_face()
-    src = face.vertices
+def align_canonical(rig: IctRig, iters: int = 30) -> np.ndarray:
+    """The canonical face (468, 3) moved onto the ICT neutral by a similarity (landmarks, then ICP)."""
+    src = load_canonical_face().vertices
     ib = np.array(list(IBUG))
     s, r, t = weighted_similarity(src[[IBUG[i] for i in ib]], rig.neutral[rig.landmarks68[ib]], np.ones(len(ib)))
     target = rig.neutral[:NARROW_FACE]
@@ -56,7 +55,14 @@ def canonical_correspondences(rig: IctRig, iters: int = 30) -> np.ndarray:
         dist, nn = tree.query(moved)
         w = (dist < np.quantile(dist, 0.9)).astype(float)  # trim the worst 10%: the outline's overhang
         s, r, t = weighted_similarity(src, target[nn], w)
-    moved = apply_similarity(src, s, r, t)
+    return apply_similarity(src, s, r, t)
+
+
+def canonical_correspondences(rig: IctRig, iters: int = 30) -> np.ndarray:
+    """(468,) ICT vertex index for each canonical-face vertex."""
+    face = load_canonical_face()
+    src = face.vertices
+    moved = align_canonical(rig, iters)
     # Lips: the nearest vertex can land on the wrong lip (the closed mouths differ by ~2 mm), so
     # vertices that follow the jaw (lower lip, chin) match only ICT vertices that follow jawOpen.
     jaw = np.linalg.norm(rig.deltas[rig.names.index("jawOpen")][:FACE_REGION], axis=1) > JAW_MOVING_CM

@@ -360,6 +360,100 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_source_model(path: str):
+    from .retarget.rigs import load_rig
+
+    return load_rig(path, units="cm")  # facemorph models and sessions are cm by definition
+
+
+def _correspondences(args: argparse.Namespace, source, target_v, target_f):
+    from .retarget.rigs import correspondences
+
+    given = [x for x in (args.correspondences, args.landmarks68) if x]
+    if len(given) > 1:
+        raise UserError("give one of --correspondences, --landmarks68 or --auto")
+    return correspondences(source, target_v, target_f, args.correspondences, args.landmarks68)
+
+
+def cmd_transfer(args: argparse.Namespace) -> int:
+    from .export import write_glb
+    from .retarget.rigs import load_mesh_cm, transfer_model
+
+    source = _load_source_model(args.model)
+    tv, tf, units = load_mesh_cm(args.target, args.units)
+    si, ti, info = _correspondences(args, source, tv, tf)
+    far_distance = None if args.far_distance is None else float(args.far_distance)
+    model, dt = transfer_model(source, tv, tf, si, ti, order=args.order, far=args.far, far_distance=far_distance)
+    out = model.save(args.output)
+    written = [str(out)]
+    if args.glb:
+        written.append(str(write_glb(args.glb, model)))
+    rep = dt.report
+    summary = {"written": written, "shapes": model.n_shapes, "target_vertices": model.n_vertices,
+               "target_units": units, "correspondences": info, "constrained": rep.n_constrained,
+               "far": rep.n_far, "free": rep.n_free, "factor_seconds": round(rep.factor_seconds, 3),
+               "mesh": rep.mesh.summary()}
+    _emit(args, summary, f"transferred {model.n_shapes} shapes onto {model.n_vertices} vertices ({info['method']} "
+          f"correspondences, {rep.n_far} still/rigid vertices) -> {out}")
+    return 0
+
+
+def _solve_map(args: argparse.Namespace, source, target):
+    from .retarget.matching import load_examples, match_by_examples
+    from .retarget.rigs import match_rigs
+
+    if args.examples:
+        x, y = load_examples(args.examples, source.names, target.names)
+        return match_by_examples(x, y, source.names, target.names, args.ridge, args.sparsity)
+    si, ti, info = _correspondences(args, source, target.neutral, target.faces)
+    log.info("matching at %d correspondences (%s)", len(si), info["method"])
+    return match_rigs(source, target, si, ti, ridge=args.ridge, sparsity=args.sparsity)
+
+
+def _map_summary(cmap) -> dict[str, Any]:
+    err = cmap.fit_error
+    return {"source_shapes": len(cmap.source_names), "target_shapes": len(cmap.target_names),
+            "nonzero": int(np.count_nonzero(cmap.matrix > 1e-3)),
+            "fit_error": None if err is None else dict(zip(cmap.source_names, np.round(err, 4).tolist(),
+                                                           strict=True))}
+
+
+def cmd_match(args: argparse.Namespace) -> int:
+    from .retarget.mapping import save_map
+    from .retarget.rigs import load_rig
+
+    source = _load_source_model(args.source)
+    target = load_rig(args.target_model, args.units)
+    cmap = _solve_map(args, source, target)
+    out = save_map(args.output, cmap)
+    _emit(args, {"written": str(out), **_map_summary(cmap)},
+          f"conversion map {len(cmap.source_names)} -> {len(cmap.target_names)} shapes -> {out}")
+    return 0
+
+
+def cmd_retarget(args: argparse.Namespace) -> int:
+    from .retarget.mapping import load_map, save_map
+    from .retarget.rigs import load_rig, retarget_session
+    from .session import Session
+
+    session = Session.load(args.session)
+    target = load_rig(args.target_model, args.units)
+    if args.map:
+        if args.examples or args.correspondences or args.landmarks68 or args.auto:
+            raise UserError("--map gives the conversion matrix; do not combine it with --examples or correspondences")
+        cmap = load_map(args.map, session.model.names, target.names)
+        how = {"map": str(args.map)}
+    else:
+        cmap = _solve_map(args, session.model, target)
+        how = {"solved": "examples" if args.examples else "geometry"}
+        if args.write_map:
+            save_map(args.write_map, cmap)
+    out = retarget_session(session, cmap, target, how).save(_session_path(args.output))
+    summary = {"written": str(out), "frames": session.n_frames, **_map_summary(cmap)}
+    _emit(args, summary, f"retargeted {session.n_frames} frames onto {len(target.names)} target shapes -> {out}")
+    return 0
+
+
 # --- parser ------------------------------------------------------------------------------------------
 
 
@@ -385,6 +479,15 @@ def _add_generation_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-shapes", type=int, default=d.max_shapes)
     p.add_argument("--source", choices=SOURCES, default=d.source, help="new shapes from the residual or full delta")
     p.add_argument("--smoothing", type=float, default=d.smoothing, help="Laplacian smoothing, cm^2 (0: off)")
+
+
+def _add_correspondence_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("correspondences (default --auto)")
+    g.add_argument("--correspondences", default=None, help="CSV of source_index,target_index or source_index,x,y,z")
+    g.add_argument("--landmarks68", default=None, help="JSON with the target's 68 iBUG landmark vertices")
+    g.add_argument("--auto", action="store_true", help="register the face onto the target automatically")
+    p.add_argument("--units", default="auto", choices=("auto", "m", "cm", "mm"), help="target units")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
 def _add_capture_args(p: argparse.ArgumentParser) -> None:
@@ -465,6 +568,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step", action="store_true", help="STEP interpolation instead of LINEAR")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("transfer", help="carry a model's shapes onto any target mesh (dense deformation transfer)")
+    p.add_argument("model", help="facemorph model or session .npz")
+    p.add_argument("--target", required=True, help="target mesh (.obj, .ply, .off, .stl, .glb, ...)")
+    _add_correspondence_args(p)
+    p.add_argument("--order", type=int, default=2, choices=(1, 2), help="1 harmonic, 2 biharmonic (default)")
+    p.add_argument("--far", default="still", choices=("still", "rigid"),
+                   help="vertices out of the correspondences' reach: stay still or move rigidly")
+    p.add_argument("--far-distance", type=float, default=None,
+                   help="reach of the correspondences, cm (default: 6 x their median spacing)")
+    p.add_argument("-o", "--output", required=True, help="output model .npz")
+    p.add_argument("--glb", default=None, help="also write the transferred rig as GLB")
+    p.set_defaults(func=cmd_transfer)
+
+    for verb, helptext in (("match", "solve a conversion map between a model's shapes and a target rig's"),
+                           ("retarget", "drive a target rig's shapes from a session")):
+        p = sub.add_parser(verb, help=helptext)
+        p.add_argument("source" if verb == "match" else "session",
+                       help="source model or session .npz" if verb == "match" else "session .npz")
+        p.add_argument("--target-model", required=True,
+                       help="target rig: model/session .npz, .glb with morph targets, or a folder of meshes")
+        if verb == "retarget":
+            p.add_argument("--map", default=None, help="conversion map TOML (else it is solved)")
+            p.add_argument("--write-map", default=None, help="also write the solved map as TOML")
+        p.add_argument("--examples", default=None, help="paired example poses TOML: solve the map from them")
+        _add_correspondence_args(p)
+        p.add_argument("--ridge", type=float, default=0.01, help="cross-talk regularisation (unitless)")
+        p.add_argument("--sparsity", type=float, default=0.02, help="L1 sparsity (unitless)")
+        p.add_argument("-o", "--output", required=True,
+                       help="output map .toml" if verb == "match" else "output session .npz")
+        p.set_defaults(func=cmd_match if verb == "match" else cmd_retarget)
 
     p = sub.add_parser("render", help="offscreen renders of a session: error, model or shapes")
     p.add_argument("session")

@@ -1,17 +1,33 @@
 """Mesh files, with vertex count and order kept exactly.
 
 OBJ (optionally gzipped) is parsed here directly: polygons are fan-triangulated, texture and normal
-indices are dropped, and vertices are never merged or reordered. Other formats (PLY, OFF, GLB, STL)
-go through pymeshlab in :func:`read_mesh`.
+indices are dropped, and vertices are never merged or reordered. Other formats (PLY, OFF, glTF, STL)
+go through pymeshlab in :func:`read_mesh`, which keeps the file's vertex order too (checked in the tests).
+:func:`inspect_mesh` reports what a solver must know about a mesh from the wild (duplicate and
+unreferenced vertices, degenerate faces, components, units) without changing it.
 """
 
 from __future__ import annotations
 
 import gzip
+import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .tolerances import DUPLICATE_REL, LENGTH_EPS_CM, SLIVER_AREA_REL
+
+log = logging.getLogger(__name__)
+
+#: Extensions read by pymeshlab (OBJ and OBJ.gz are parsed here).
+MESHLAB_FORMATS = (".ply", ".off", ".stl", ".glb", ".gltf", ".3ds", ".wrl", ".dae", ".fbx")
+
+#: Bounding-box diagonal of a head or face in each unit: a face is ~20 cm across, a whole head ~35 cm.
+#: Anything 0.08-0.8 is metres, 8-80 centimetres, 80-800 millimetres.
+UNIT_RANGES = {"m": (0.08, 0.8), "cm": (8.0, 80.0), "mm": (80.0, 800.0)}
+UNIT_TO_CM = {"m": 100.0, "cm": 1.0, "mm": 0.1}
 
 
 def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -55,3 +71,117 @@ def write_obj(path: str | Path, vertices: NDArray[np.floating], faces: NDArray[n
         np.savetxt(fh, np.asarray(vertices, np.float64), fmt="v %.6f %.6f %.6f")
         np.savetxt(fh, np.asarray(faces, np.int64) + 1, fmt="f %d %d %d")
     return path
+
+
+def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """(V (n, 3) float64, F (m, 3) int64) from OBJ(.gz), PLY, OFF, STL, glTF/GLB and the other formats
+    pymeshlab reads. Polygons are triangulated; vertex order and count are the file's.
+
+    Raises ``ValueError`` naming the file for a missing, empty or unreadable file, or NaN coordinates.
+    """
+    path = Path(path)
+    name = path.name.lower()
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path}: empty file")
+    if name.endswith((".obj", ".obj.gz")):
+        v, f = read_obj(path)
+    elif name.endswith(MESHLAB_FORMATS):
+        import pymeshlab
+
+        ms = pymeshlab.MeshSet()
+        try:
+            ms.load_new_mesh(str(path))
+        except pymeshlab.PyMeshLabException as exc:
+            raise ValueError(f"{path}: not a readable mesh ({str(exc).strip()})") from None
+        if ms.mesh_number() > 1:  # a glTF scene with several meshes: concatenate, in file order
+            parts = [ms.mesh(i) for i in range(ms.mesh_number())]
+        else:
+            parts = [ms.current_mesh()]
+        vs, fs, base = [], [], 0
+        for m in parts:
+            vs.append(np.asarray(m.vertex_matrix(), np.float64))
+            fs.append(np.asarray(m.face_matrix(), np.int64).reshape(-1, 3) + base)
+            base += len(vs[-1])
+        v, f = np.concatenate(vs), np.concatenate(fs)
+    else:
+        raise ValueError(f"{path}: unsupported mesh format; expected .obj, .obj.gz or one of {MESHLAB_FORMATS}")
+    if len(v) == 0:
+        raise ValueError(f"{path}: no vertices")
+    if not np.isfinite(v).all():
+        bad = int((~np.isfinite(v).all(axis=1)).sum())
+        raise ValueError(f"{path}: {bad} vertices have NaN or infinite coordinates")
+    return v, f
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """What :func:`inspect_mesh` found. Index arrays are into the original vertex and face order.
+
+    ``representative[i]`` is the first vertex at the same position as vertex ``i`` (``i`` itself when
+    unique); ``good_faces`` are the faces that are not degenerate (repeated index or zero area);
+    ``unreferenced`` vertices belong to no good face; ``component`` labels each vertex's connected
+    component (after merging duplicates; unreferenced vertices get their own labels); ``units`` is
+    the guess from the size ("m", "cm", "mm" or "unknown").
+    """
+
+    n_vertices: int
+    n_faces: int
+    representative: NDArray[np.int64]
+    good_faces: NDArray[np.bool_]
+    unreferenced: NDArray[np.int64]
+    component: NDArray[np.int64]
+    n_components: int
+    diagonal: float
+    units: str
+
+    @property
+    def n_duplicates(self) -> int:
+        return int(np.count_nonzero(self.representative != np.arange(self.n_vertices)))
+
+    def summary(self) -> str:
+        return (f"{self.n_vertices} vertices, {self.n_faces} triangles, {self.n_duplicates} duplicate and "
+                f"{len(self.unreferenced)} unreferenced vertices, {int((~self.good_faces).sum())} degenerate "
+                f"faces, {self.n_components} components, size {self.diagonal:.4g} (looks like {self.units})")
+
+
+def guess_units(vertices: NDArray[np.float64]) -> tuple[float, str]:
+    """(bounding-box diagonal, "m" | "cm" | "mm" | "unknown") for a face or head mesh."""
+    diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) if len(vertices) else 0.0
+    for unit, (lo, hi) in UNIT_RANGES.items():
+        if lo <= diag < hi:
+            return diag, unit
+    return diag, "unknown"
+
+
+def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> MeshReport:
+    """Find duplicate and unreferenced vertices, degenerate faces and components; changes nothing."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    n = len(v)
+    diag, units = guess_units(v)
+    # duplicates: same position to well below any modelling precision (relative to the mesh size)
+    scale = max(diag, LENGTH_EPS_CM)
+    key = np.round(v / (scale * DUPLICATE_REL)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    representative = first[inverse.reshape(-1)].astype(np.int64)
+    fr = representative[f]
+    repeated = (fr[:, 0] == fr[:, 1]) | (fr[:, 1] == fr[:, 2]) | (fr[:, 0] == fr[:, 2])
+    area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    good = ~repeated & (area2 > 2 * SLIVER_AREA_REL * scale**2)
+    used = np.zeros(n, bool)
+    used[fr[good].ravel()] = True
+    used = used[representative]
+    unreferenced = np.flatnonzero(~used)
+    g = fr[good]
+    rows = np.concatenate([g[:, 0], g[:, 1], g[:, 2], np.arange(n)])
+    cols = np.concatenate([g[:, 1], g[:, 2], g[:, 0], representative])
+    adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _n_comp, labels = connected_components(adj, directed=False)
+    # count components among referenced vertices only (each stray vertex is its own "component")
+    n_surface = len(np.unique(labels[used])) if used.any() else 0
+    return MeshReport(n, len(f), representative, good, unreferenced, labels.astype(np.int64), n_surface, diag, units)

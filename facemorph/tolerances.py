@@ -24,3 +24,11 @@ GRAM_RIDGE_REL = 1e-12
 #: Scores (probabilities) from the networks are compared against thresholds in [0, 1]; this is the
 #: clip applied to logits before the sigmoid, as MediaPipe does (score_clipping_thresh).
 LOGIT_CLIP = 100.0
+
+#: Two vertices of a mesh from a file are "the same" when they agree to this fraction of the mesh's
+#: bounding-box diagonal (1e-9 of a 30 cm head is 3 nm: only exact or float-printing duplicates).
+DUPLICATE_REL = 1e-9
+
+#: A triangle is degenerate when its area is below this fraction of the squared bounding-box diagonal
+#: (1e-14 of (30 cm)^2 ~ 1e-11 cm^2): a cotangent weight on it would overflow.
+SLIVER_AREA_REL = 1e-14

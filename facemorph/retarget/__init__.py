@@ -1,0 +1,1 @@
+"""Retargeting: conversion maps (the paper's matrix), least-squares matching, dense deformation transfer."""

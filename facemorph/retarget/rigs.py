@@ -1,0 +1,197 @@
+"""Whole models and sessions across rigs: load a target rig, transfer a model onto a mesh, retarget a
+session through a conversion map, and solve the map between two rigs.
+
+A target *rig* is a :class:`~facemorph.blendshapes.BlendshapeModel` in the target's own topology. It
+loads from a facemorph model ``.npz``, a session (its model), a GLB/glTF with morph targets (names
+from ``mesh.extras.targetNames``), or a folder holding one neutral mesh (a file whose name contains
+``neutral``) with one mesh per shape beside it or in ``expressions/`` (the ICT-FaceKit layout). Rigs
+in metres or millimetres are converted to cm (facemorph's unit) with a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..blendshapes.model import BlendshapeModel
+from ..files import load_npz
+from ..meshio import UNIT_TO_CM, guess_units, read_mesh
+from ..session import Session
+from .correspondence import (
+    ibug68_indices,
+    load_landmarks68,
+    load_pairs_csv,
+    register_face,
+)
+from .mapping import ConversionMap
+from .matching import match_by_geometry
+from .transfer import DeformationTransfer
+
+log = logging.getLogger(__name__)
+
+MESH_SUFFIXES = (".obj", ".obj.gz", ".ply", ".off", ".stl", ".glb", ".gltf")
+
+
+def _strip(name: str) -> str:
+    for suffix in sorted(MESH_SUFFIXES, key=len, reverse=True):
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def to_cm(vertices: NDArray[np.float64], units: str, what: str) -> tuple[float, str]:
+    """The factor that brings ``vertices`` to cm, and the units used (``units="auto"`` guesses and warns)."""
+    if units == "auto":
+        diag, units = guess_units(vertices)
+        if units == "unknown":
+            log.warning("%s: size %.4g does not look like a face in m, cm or mm; taken as cm", what, diag)
+            units = "cm"
+        elif units != "cm":
+            log.warning("%s: size %.4g looks like %s; converting to cm (say --units to override)", what, diag, units)
+    if units not in UNIT_TO_CM:
+        raise ValueError(f"units: expected one of auto, {', '.join(UNIT_TO_CM)}, got {units!r}")
+    return UNIT_TO_CM[units], units
+
+
+def load_mesh_cm(path: str | Path, units: str = "auto") -> tuple[NDArray[np.float64], NDArray[np.int64], str]:
+    """(V cm, F, units of the file) of a target mesh; vertex order kept."""
+    v, f = read_mesh(path)
+    factor, units = to_cm(v, units, str(path))
+    return v * factor, f, units
+
+
+def load_rig(path: str | Path, units: str = "auto") -> BlendshapeModel:
+    """A target rig from a model/session ``.npz``, a GLB/glTF with morph targets, or a mesh folder."""
+    path = Path(path)
+    if path.is_dir():
+        return _load_rig_folder(path, units)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file or folder")
+    if path.suffix.lower() == ".npz":
+        data = load_npz(path)
+        if "session_format" in data:
+            return Session.load(path).model
+        return BlendshapeModel.load(path)
+    if path.suffix.lower() in (".glb", ".gltf"):
+        from ..export.gltf import read_glb
+
+        try:
+            d = read_glb(path)
+        except Exception as exc:
+            raise ValueError(f"{path}: not a readable glTF rig ({type(exc).__name__}: {exc})") from None
+        return _rig(d["neutral"], d["faces"], list(d["names"]), d["deltas"], "cm")
+    raise ValueError(f"{path}: expected a model or session .npz, a .glb/.gltf rig or a folder of meshes")
+
+
+def _rig(neutral, faces, names, deltas, units: str, what: str = "rig") -> BlendshapeModel:
+    factor, _ = to_cm(np.asarray(neutral), units, what)
+    names = list(names) or [f"shape_{j:02d}" for j in range(len(deltas))]
+    n = len(neutral)
+    return BlendshapeModel(np.asarray(neutral) * factor, np.asarray(faces, np.int64), np.ones((1, n)), ["all"],
+                           np.asarray(deltas).reshape(-1, n, 3) * factor, names, np.zeros(len(deltas), np.int64))
+
+
+def _load_rig_folder(folder: Path, units: str) -> BlendshapeModel:
+    meshes = sorted(p for p in folder.iterdir() if p.name.lower().endswith(MESH_SUFFIXES))
+    neutral = [p for p in meshes if "neutral" in p.name.lower()]
+    if len(neutral) != 1:
+        raise ValueError(f"{folder}: expected exactly one mesh named '*neutral*' in the folder, found "
+                         f"{[p.name for p in neutral]}")
+    shapes_dir = folder / "expressions"
+    shapes = sorted(p for p in (shapes_dir.iterdir() if shapes_dir.is_dir() else meshes)
+                    if p.name.lower().endswith(MESH_SUFFIXES) and p != neutral[0])
+    if not shapes:
+        raise ValueError(f"{folder}: no shape meshes beside the neutral or in expressions/")
+    v0, f0 = read_mesh(neutral[0])
+    deltas = np.empty((len(shapes), len(v0), 3))
+    for j, p in enumerate(shapes):
+        v, _ = read_mesh(p)
+        if v.shape != v0.shape:
+            raise ValueError(f"{p}: {len(v)} vertices, but the neutral {neutral[0].name} has {len(v0)}")
+        deltas[j] = v - v0
+    log.info("rig %s: %d vertices, %d shapes", folder, len(v0), len(shapes))
+    return _rig(v0, f0, [_strip(p.name) for p in shapes], deltas, units, str(folder))
+
+
+def correspondences(source: BlendshapeModel, target_vertices: NDArray[np.float64], target_faces: NDArray[np.int64],
+                    pairs: str | Path | None = None, landmarks68: str | Path | None = None,
+                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], dict[str, Any]]:
+    """(source_index, target_index, info) from a pairs CSV, a landmarks-68 JSON, or automatic registration.
+
+    ``landmarks68`` needs a source in the 468-vertex face topology; it guides a registration that
+    gives all 468 pairs. With neither, the registration runs unguided (the target facing +z, +y up).
+    """
+    if pairs is not None:
+        s, t = load_pairs_csv(pairs, source.n_vertices, target_vertices)
+        return s, t, {"method": "pairs", "pairs": len(s)}
+    guide = None
+    if landmarks68 is not None:
+        if source.n_vertices != 468:
+            raise ValueError(f"--landmarks68: the source has {source.n_vertices} vertices; the 68-landmark "
+                             "map is for the 468-vertex face topology (give --correspondences instead)")
+        guide = (ibug68_indices(), load_landmarks68(landmarks68, len(target_vertices)))
+    reg = register_face(source.neutral, source.faces, target_vertices, target_faces, guide)
+    info = {"method": "landmarks68" if guide else "auto", "pairs": source.n_vertices,
+            "median_distance": float(np.median(reg.distance)), "p95_distance": float(np.quantile(reg.distance, 0.95))}
+    return np.arange(source.n_vertices), reg.target_index, info
+
+
+def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64], target_faces: NDArray[np.int64],
+                   source_index: NDArray[np.int64], target_index: NDArray[np.int64], **kwargs: Any,
+                   ) -> tuple[BlendshapeModel, DeformationTransfer]:
+    """The source's shapes carried onto the target mesh (kwargs go to :class:`DeformationTransfer`).
+
+    The result has the target as its neutral and the transferred *effective* shapes (group weights
+    applied) as deltas; names, group names and each shape's group are the source's, and every group
+    weight is 1 on the target so evaluating the result reproduces the transfer exactly. Any session's
+    weights for the source drive it unchanged.
+    """
+    dt = DeformationTransfer(target_vertices, target_faces, target_index, source.neutral[source_index], **kwargs)
+    deltas = dt.transfer(source.effective_deltas()[:, source_index]) if source.n_shapes else np.zeros(
+        (0, len(target_vertices), 3))
+    g = len(source.group_names)
+    model = BlendshapeModel(target_vertices, target_faces, np.ones((g, len(target_vertices))), list(source.group_names),
+                            deltas, list(source.names), source.shape_group.copy())
+    return model, dt
+
+
+def match_rigs(source: BlendshapeModel, target: BlendshapeModel, source_index: NDArray[np.int64],
+               target_index: NDArray[np.int64], **kwargs: Any) -> ConversionMap:
+    """The conversion matrix from ``source``'s shapes to ``target``'s by geometry at the correspondences."""
+    return match_by_geometry(source.neutral[source_index], source.effective_deltas()[:, source_index], source.names,
+                             target.neutral, target.effective_deltas(), target.names, target_index, **kwargs)
+
+
+def retarget_session(session: Session, cmap: ConversionMap, target: BlendshapeModel,
+                     provenance: dict[str, Any] | None = None) -> Session:
+    """A session that drives ``target``'s shapes: ``clip(A @ a, 0, 1)`` per frame, NaN where no face.
+
+    Timing, pose, found flags and the capture's fit errors are kept (they describe the capture); the
+    per-group errors are NaN (they were measured on the source's groups). ``cmap`` is aligned by name
+    to the session's source shapes and to the target's shapes.
+    """
+    cmap = cmap.aligned_to(session.model.names)
+    if cmap.target_names != list(target.names):
+        index = {n: i for i, n in enumerate(cmap.target_names)}
+        missing = [n for n in target.names if n not in index]
+        extra = [n for i, n in enumerate(cmap.target_names) if n not in target.names and cmap.matrix[i].any()]
+        if extra:
+            raise ValueError(f"map: target shapes {extra[:5]} are not in the target rig")
+        rows = np.zeros((len(target.names), len(cmap.source_names)))
+        for i, n in enumerate(target.names):
+            if n in index:
+                rows[i] = cmap.matrix[index[n]]
+        if missing:
+            log.info("retarget: %d target shapes are not in the map and stay at 0", len(missing))
+        cmap = ConversionMap(cmap.source_names, list(target.names), rows, cmap.fit_error, cmap.comment)
+    weights = cmap.apply(session.weights)
+    weights[~session.found] = np.nan
+    prov = {**session.provenance, "retarget": provenance or {}}
+    return Session(target, session.timestamps, session.found, weights, session.pose, session.rms_mm,
+                   session.max_mm, session.sse_cm2, np.full((session.n_frames, len(target.group_names)), np.nan),
+                   session.added_at, session.neutral_frames, session.settings, prov, session.image_size,
+                   signal_mm=session.signal_mm)

@@ -1,0 +1,214 @@
+"""Dense deformation transfer: carry displacements known at a few hundred correspondences onto every
+vertex of a target mesh.
+
+The source (the 468-vertex captured face, or any sparse point set) moves by ``d_i`` at points that
+correspond to target vertices ``c_i``. The target's displacement field ``x`` minimises a smoothness
+energy on the target surface with ``x[c_i]`` fixed:
+
+- ``order=2`` (default): biharmonic, ``x^T L M^-1 L x`` with libigl's cotangent Laplacian L and Voronoi
+  mass M. Smooth (C1) across the constraints, so sparse samples give a smooth field.
+- ``order=1``: harmonic, ``-x^T L x``; cheaper, with kinks at the constraints.
+
+The source displacements are first brought into the target frame by the similarity that best maps
+the source points onto the corresponding target vertices (so a target in metres or turned sideways
+gets deltas in its own units and axes). The quadratic is factorised once by
+``igl.min_quad_with_fixed_precompute`` and every shape is one back-substitution (all shapes and all
+three coordinates go in one right-hand side).
+
+Vertices the correspondences cannot reach stay still (``far="still"``) or follow the best rigid motion
+of the constrained points (``far="rigid"``): whole components without a correspondence (eyeballs,
+teeth, a stray part), unreferenced vertices, and vertices farther than ``far_cm`` from every
+correspondence (the back of the head). Duplicate vertices (a UV seam) are solved once and share the
+result; degenerate triangles are left out of the Laplacian. The target's vertex order and count are
+never changed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..meshio import MeshReport, inspect_mesh
+from ..procrustes import weighted_similarity
+from ..validation import as_array, check_faces, check_vertices
+
+log = logging.getLogger(__name__)
+
+FAR_MODES = ("still", "rigid")
+#: Default reach of the correspondences on the target, as a multiple of their median spacing (the
+#: median distance from a correspondence to its nearest neighbour). Beyond it a vertex is "far".
+FAR_SPACINGS = 6.0
+
+
+@dataclass(frozen=True)
+class TransferReport:
+    """What one :class:`DeformationTransfer` set-up found and cost."""
+
+    mesh: MeshReport
+    n_constrained: int
+    n_far: int
+    n_free: int
+    scale: float  # target units per source unit
+    far_distance: float  # target units
+    factor_seconds: float
+
+
+class DeformationTransfer:
+    """Precomputed transfer onto one target mesh; :meth:`transfer` maps any number of shapes.
+
+    Parameters
+    ----------
+    target_vertices : (n, 3) float64, the target neutral, any units.
+    target_faces : (m, 3) int64, triangles (quads must be split before; :func:`facemorph.meshio.read_mesh`
+        does it).
+    target_index : (c,) int64, the target vertex of each correspondence.
+    source_points : (c, 3) float64, the source's neutral at the correspondences (source units, cm for a
+        facemorph model). Used for the similarity source -> target.
+    order : 1 (harmonic) or 2 (biharmonic).
+    far : "still" or "rigid", for the vertices the correspondences do not reach.
+    far_distance : target units; vertices farther than this from every correspondence are "far".
+        Default ``FAR_SPACINGS`` x the median spacing of the correspondences; ``inf`` turns it off.
+    """
+
+    def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
+                 source_points: ArrayLike, order: int = 2, far: str = "still",
+                 far_distance: float | None = None) -> None:
+        import igl
+        import scipy.sparse as sp
+        from scipy.spatial import cKDTree
+
+        t0 = time.perf_counter()
+        v = check_vertices("target_vertices", target_vertices)
+        f = check_faces("target_faces", target_faces, len(v))
+        idx = as_array("target_index", target_index, np.int64).reshape(-1)
+        src = check_vertices("source_points", source_points, len(idx))
+        if len(idx) < 3:
+            raise ValueError(f"target_index: expected at least 3 correspondences, got {len(idx)}")
+        if idx.min() < 0 or idx.max() >= len(v):
+            raise ValueError(f"target_index: expected indices in [0, {len(v)}), got {idx.min()}..{idx.max()}")
+        if order not in (1, 2, 3):
+            raise ValueError(f"order: expected 1 (harmonic), 2 (biharmonic) or 3 (triharmonic), got {order!r}")
+        if far not in FAR_MODES:
+            raise ValueError(f"far: expected one of {FAR_MODES}, got {far!r}")
+        self.n = len(v)
+        self._v = v
+        self.order, self.far = order, far
+        rep = inspect_mesh(v, f)
+        self.mesh = rep
+        s, r, t = weighted_similarity(src, v[idx], np.ones(len(idx)))
+        self._scale, self._rotation = float(s), r
+        resid = np.linalg.norm(s * src @ r.T + t - v[idx], axis=1)
+        log.info("transfer: similarity source -> target scale %.4g, residual median %.3g target units",
+                 s, float(np.median(resid)))
+
+        # solve on the merged, referenced vertices ("nodes")
+        node_of = rep.representative
+        referenced = np.ones(self.n, bool)
+        referenced[rep.unreferenced] = False
+        nodes = np.unique(node_of[referenced])
+        local = np.full(self.n, -1, np.int64)
+        local[nodes] = np.arange(len(nodes))
+        faces = local[node_of[f[rep.good_faces]]]
+        vn = v[nodes]
+        self._constraint_node = local[node_of[idx]]
+        if (self._constraint_node < 0).any():
+            bad = idx[self._constraint_node < 0][:5]
+            raise ValueError(f"target_index: correspondences on unreferenced vertices (e.g. {bad.tolist()})")
+        # several correspondences on one node: their displacements are averaged
+        cnodes, self._slot = np.unique(self._constraint_node, return_inverse=True)
+        counts = np.bincount(self._slot, minlength=len(cnodes)).astype(np.float64)
+        self._average = sp.csr_matrix((1.0 / counts[self._slot], (self._slot, np.arange(len(idx)))),
+                                      shape=(len(cnodes), len(idx)))
+
+        # far nodes: in a component with no correspondence, or out of reach
+        comp = rep.component[nodes]
+        reached = np.isin(comp, rep.component[nodes[cnodes]])
+        cpos = vn[cnodes]
+        if far_distance is None:
+            spacing = cKDTree(cpos).query(cpos, k=2)[0][:, 1] if len(cpos) > 1 else np.ones(1)
+            far_distance = FAR_SPACINGS * float(np.median(spacing))
+        self.far_distance = float(far_distance)
+        dist = cKDTree(cpos).query(vn)[0]
+        far_nodes = np.flatnonzero((~reached) | (dist > self.far_distance))
+        far_nodes = np.setdiff1d(far_nodes, cnodes)
+        self._cnodes, self._far_nodes = cnodes, far_nodes
+        self._nodes, self._local = nodes, local
+        known = np.concatenate([cnodes, far_nodes]).astype(np.int64)
+
+        lap = -igl.cotmatrix(vn, faces)  # positive semi-definite
+        q = lap
+        if order > 1:
+            mass = igl.massmatrix(vn, faces, igl.MASSMATRIX_TYPE_VORONOI)
+            m_diag = np.asarray(mass.diagonal()).copy()
+            m_diag[m_diag <= 0] = np.min(m_diag[m_diag > 0]) if (m_diag > 0).any() else 1.0
+            step = sp.diags(1.0 / m_diag) @ lap
+            for _ in range(order - 1):
+                q = q @ step
+            q = 0.5 * (q + q.T)
+        q = q.tocsc()
+        # isolated nodes (on no good face) have no energy: fix them with the far ones
+        isolated = np.flatnonzero(np.asarray(abs(q).sum(axis=1)).ravel() == 0)
+        isolated = np.setdiff1d(isolated, known)
+        if len(isolated):
+            far_nodes = np.union1d(far_nodes, isolated)
+            self._far_nodes = far_nodes
+            known = np.concatenate([cnodes, far_nodes]).astype(np.int64)
+        self._known = known
+        self._data = igl.min_quad_with_fixed_data()
+        ok = igl.min_quad_with_fixed_precompute(q, known, sp.csc_matrix((0, len(nodes))), True, self._data)
+        if ok is False:
+            raise ValueError("target mesh: the smoothness system could not be factorised (degenerate mesh?)")
+        self._n_nodes = len(nodes)
+        self.report = TransferReport(rep, len(cnodes), len(far_nodes), len(nodes) - len(known), self._scale,
+                                     self.far_distance, time.perf_counter() - t0)
+        log.info("transfer: %s; %d constrained, %d far, %d free nodes; factorised in %.2f s", rep.summary(),
+                 len(cnodes), len(far_nodes), self.report.n_free, self.report.factor_seconds)
+
+    def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
+        """Target deltas (k, n, 3), target units and axes, from source deltas (k, c, 3) at the correspondences."""
+        import igl
+
+        d = as_array("deltas", deltas, np.float64)
+        if d.ndim == 2:
+            d = d[None]
+        if d.ndim != 3 or d.shape[1:] != (self._average.shape[1], 3):
+            raise ValueError(f"deltas: expected shape (k, {self._average.shape[1]}, 3), got {d.shape}")
+        k = len(d)
+        # into the target frame, then averaged per constrained node: (n_c, k * 3)
+        moved = self._scale * d @ self._rotation.T
+        y_c = self._average @ moved.transpose(1, 0, 2).reshape(moved.shape[1], k * 3)
+        y_far = np.zeros((len(self._far_nodes), k * 3))
+        if self.far == "rigid" and len(self._far_nodes):
+            y_far = self._rigid_far(y_c.reshape(-1, k, 3)).reshape(len(self._far_nodes), k * 3)
+        y = np.vstack([y_c, y_far])
+        z = igl.min_quad_with_fixed_solve(self._data, np.zeros((self._n_nodes, k * 3)), y, np.zeros((0, k * 3)))
+        z = np.asarray(z).reshape(self._n_nodes, k, 3)
+        out = np.zeros((k, self.n, 3))
+        has = self._local[self.mesh.representative] >= 0
+        out[:, has] = z[self._local[self.mesh.representative[has]]].transpose(1, 0, 2)
+        if self.far == "rigid" and len(self.mesh.unreferenced):
+            unref = self.mesh.unreferenced
+            out[:, unref] = self._rigid_at(y_c.reshape(-1, k, 3), self._v[unref])
+        return out
+
+    def _rigid_far(self, y_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        pos = self._v[self._nodes[self._far_nodes]]
+        return self._rigid_at(y_c, pos).transpose(1, 0, 2)
+
+    def _rigid_at(self, y_c: NDArray[np.float64], positions: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(k, p, 3) displacement at ``positions`` of the best rigid motion of the constrained nodes."""
+        base = self._v[self._nodes[self._cnodes]]
+        k = y_c.shape[1]
+        _s, r, t = weighted_similarity(np.broadcast_to(base, (k, *base.shape)),
+                                      base[None] + y_c.transpose(1, 0, 2), np.ones((k, len(base))), scale=False)
+        return np.einsum("kij,pj->kpi", r, positions) + t[:, None] - positions[None]
+
+
+def transfer_deltas(target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
+                    source_points: ArrayLike, deltas: ArrayLike, **kwargs) -> NDArray[np.float64]:
+    """One call: :class:`DeformationTransfer` (kwargs) then :meth:`~DeformationTransfer.transfer`."""
+    return DeformationTransfer(target_vertices, target_faces, target_index, source_points, **kwargs).transfer(deltas)
