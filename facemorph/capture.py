@@ -36,6 +36,7 @@ from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, OneEuroFilter
 from .geometry import DEFAULT_VERTICAL_FOV_DEG, FaceGeometry
 from .session import Session
 from .sources import Frame, FrameSource, open_source
+from .validation import check_vertices
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,8 @@ class CaptureSettings:
     max_frames: int | None = None
     refit: bool = True
     stream: str | None = None
+    #: automatic generation (off: the model grows only by hand, e.g. the studio's "add shape")
+    generate: bool = True
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
@@ -216,6 +219,9 @@ class Capture:
         self._neutral_fixed: NDArray[np.float64] | None = None
         self.image_size = (0, 0)
         self.offset_t = 0.0
+        #: the newest fitted frame: metric landmarks (468, 3) cm and its FitResult (for live views)
+        self.last_metric: NDArray[np.float64] | None = None
+        self.last_fit = None
         if resume is not None:
             self._resume(resume)
         elif settings.neutral not in ("auto",) and not settings.neutral.lstrip("-").isdigit():
@@ -247,6 +253,7 @@ class Capture:
 
     def _start_generator(self, model: BlendshapeModel) -> None:
         self.generator = AutoGenerator(model, self.settings.generation())
+        self.generator.generate = self.settings.generate
         w, h = self.image_size
         if w and h:
             self.geometry = FaceGeometry(w, h, self.settings.fov_deg, reference=model.neutral)
@@ -308,6 +315,7 @@ class Capture:
         gen = self.generator
         index = len(self._rows["timestamps"]) if row is None else row
         res = gen.step(metric, index)
+        self.last_metric, self.last_fit = metric, res
         if row is None:
             row = self._record(t, True, res, pose)
         else:
@@ -323,6 +331,21 @@ class Capture:
                 self._store = _FrameStore()
             self._store.append(metric)
             self._metric_rows.append(row)
+
+    def set_neutral(self, metric: NDArray[np.float64]) -> None:
+        """Start over from ``metric`` (468, 3) cm as the neutral: the model's shapes are dropped (the
+        studio's "set neutral now"); frames already recorded keep their old weights."""
+        model = initial_model(check_vertices("metric", metric, NUM_VERTICES), load_canonical_face().faces,
+                              self.settings.groups)
+        self._neutral_fixed = model.neutral
+        self._pending.clear()
+        self._start_generator(model)
+        self.neutral_frames = np.array([len(self._rows["timestamps"]) - 1], np.int64)
+        if self._store is not None:  # old frames were fitted against another neutral: no refit for them
+            self._store.close()
+            self._store = None
+            self._metric_rows = []
+        log.info("neutral set from frame %d", self.neutral_frames[0])
 
     def _calibration_ready(self) -> bool:
         if self._neutral_fixed is not None:

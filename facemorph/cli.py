@@ -353,7 +353,13 @@ def cmd_render(args: argparse.Namespace) -> int:
     except ValueError:
         raise UserError(f"--size: expected WxH in pixels, got {args.size!r}") from None
     bar = _progress(None, "render")
-    paths = render_session(Session.load(args.session), args.output, args.view, _parse_slice(args.frames), (w, h))
+    target = None
+    if args.target_model:
+        from .retarget.rigs import load_rig
+
+        target = load_rig(args.target_model)
+    paths = render_session(Session.load(args.session), args.output, args.view, _parse_slice(args.frames), (w, h),
+                           target=target)
     bar.close()
     summary = {"view": args.view, "written": len(paths), "output": str(args.output)}
     _emit(args, summary, f"rendered {args.view} -> {args.output} ({len(paths)} file(s))")
@@ -600,10 +606,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output map .toml" if verb == "match" else "output session .npz")
         p.set_defaults(func=cmd_match if verb == "match" else cmd_retarget)
 
-    p = sub.add_parser("render", help="offscreen renders of a session: error, model or shapes")
+    sub.add_parser("studio", help="the Open3D studio app: facemorph studio [INPUT|SESSION] [--screenshot PNG "
+                   "--quit-after S] (see facemorph studio --help)")
+
+    p = sub.add_parser("render", help="offscreen renders of a session: error, model, shapes or retarget")
     p.add_argument("session")
     p.add_argument("-o", "--output", required=True, help="OUT.mp4, a folder for PNGs, or shapes.png")
-    p.add_argument("--view", choices=("error", "model", "shapes"), default="error")
+    p.add_argument("--view", choices=("error", "model", "shapes", "retarget"), default="error")
+    p.add_argument("--target-model", default=None, help="for --view retarget: a rig with the session's shape names")
     p.add_argument("--frames", help="A:B frame range")
     p.add_argument("--size", default="480x360", help="WxH pixels")
     p.add_argument("--json", action="store_true")
@@ -622,6 +632,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["studio"]:  # the GUI app parses its own arguments (apps/studio)
+        try:
+            from facemorph_studio.app import main as studio_main
+        except ImportError as exc:
+            print(f"facemorph studio: error: the studio app is not installed ({exc})", file=sys.stderr)
+            return EXIT_USER_ERROR
+        return studio_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

@@ -222,11 +222,13 @@ def contact_sheet(renderer: MeshRenderer, neutral: NDArray[np.floating], faces: 
 
 
 def render_session(session, output, view: str = "error", frames: slice | None = None,
-                   size: tuple[int, int] = DEFAULT_SIZE, backend: str | None = None) -> list:
+                   size: tuple[int, int] = DEFAULT_SIZE, backend: str | None = None, target=None) -> list:
     """``facemorph render``: error-coloured frames, model reconstructions or the shapes contact sheet.
 
     ``output`` ending in ``.mp4`` gets a video; anything else is a folder of PNGs. ``view="error"``
-    needs the session's metric landmarks (``--keep-landmarks``).
+    needs the session's metric landmarks (``--keep-landmarks``). ``view="retarget"`` animates
+    ``target`` (a BlendshapeModel, e.g. from ``facemorph transfer``) with the session's weights, matched
+    by shape name.
     """
     from pathlib import Path
 
@@ -248,6 +250,14 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
         path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
         return [path]
+    name_map = None
+    if view == "retarget":
+        if target is None:
+            raise ValueError("view retarget needs a target rig (--target-model)")
+        index = {n: j for j, n in enumerate(model.names)}
+        name_map = np.array([index.get(n, -1) for n in target.names])
+        if (name_map < 0).all():
+            raise ValueError("the target rig shares no shape name with the session's model")
     if view == "error" and session.metric is None:
         raise ValueError("view error needs the captured landmarks: capture with --keep-landmarks")
     idx = np.arange(session.n_frames)[frames] if frames is not None else np.arange(session.n_frames)
@@ -261,8 +271,13 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
         out.mkdir(parents=True, exist_ok=True)
     try:
         for i in idx:
-            recon = model.evaluate(np.nan_to_num(session.weights[i].astype(np.float64)))
-            if view == "error":
+            weights = np.nan_to_num(session.weights[i].astype(np.float64))
+            recon = model.evaluate(weights)
+            if name_map is not None:
+                tv = target.evaluate(np.where(name_map >= 0, weights[np.maximum(name_map, 0)], 0.0))
+                # frame the target by its height (the default camera frames an 18 cm face)
+                img = renderer.render(tv, target.faces, eye=(0.0, 0.0, CAMERA_DISTANCE_CM * np.ptp(tv[:, 1]) / 18.0))
+            elif view == "error":
                 err = np.linalg.norm(session.metric[i] - recon, axis=1)
                 title = f"frame {i}: RMS {session.rms_mm[i]:.2f} mm"
                 img = error_image(renderer, session.metric[i], model.faces, err, title)
@@ -283,4 +298,36 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
     return [out] if video else written
 
 
-VIEWS = ("error", "model", "shapes")
+VIEWS = ("error", "model", "shapes", "retarget")
+
+
+def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating], added_s: NDArray[np.floating],
+                     threshold_mm: float, size: tuple[int, int] = (320, 200)) -> NDArray[np.uint8]:
+    """The error over time (the paper's Figure 10) as an RGB image (h, w, 3) uint8 of ``size`` (w, h):
+    the RMS error (mm), the threshold line and a marker where each shape was added. Uses matplotlib's
+    Agg canvas directly (no pyplot state), so any thread may call it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    w, h = size
+    dpi = 100
+    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.13, 0.17, 0.83, 0.76))
+    t = np.asarray(times_s, np.float64)
+    y = np.asarray(rms_mm, np.float64)
+    if len(t):
+        ax.plot(t, y, lw=0.9, color="#1f4e99")
+        ax.set_xlim(t[0], max(t[-1], t[0] + 1.0))
+    ax.axhline(threshold_mm, color="#c0392b", ls="--", lw=0.9)
+    added = np.asarray(added_s, np.float64)
+    if len(added) and len(t):
+        ya = np.interp(added, t, y) if len(t) > 1 else np.full(len(added), y[0])
+        ax.plot(added, ya, "v", color="#e67e22", ms=4)
+    top = max(2.0 * threshold_mm, float(np.nanmax(y)) * 1.1 if len(y) and np.isfinite(y).any() else 0.0)
+    ax.set_ylim(0, top)
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("time (s)", fontsize=7, labelpad=1)
+    ax.grid(alpha=0.3)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -174,6 +174,19 @@ class AutoGenerator:
         name = name or f"shape{self._counter:03d}_{self.model.group_names[group]}"
         self._install(self.model.with_shape(delta, name, group))
 
+    def remove_shapes(self, indices) -> None:
+        """Delete shapes (by index) from the model; the solver and the usage counts follow."""
+        idx = np.atleast_1d(np.asarray(indices, np.int64))
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.model.n_shapes):
+            raise ValueError(f"indices: expected shape indices in [0, {self.model.n_shapes}), got {idx.tolist()}")
+        keep = np.ones(self.model.n_shapes, bool)
+        keep[idx] = False
+        prev = self.solver.prev[keep] if len(self.solver.prev) == len(keep) else np.zeros(int(keep.sum()))
+        self.model = self.model.without_shapes(idx)
+        self.solver = BoundedSolver(self.model, self.solver.mass, l2=self.settings.l2, lt=self.settings.lt)
+        self.solver.prev = prev
+        self.usage = self.usage[keep]
+
     def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None) -> int:
         """Manual add: the frame's full delta for one group (or every group); returns shapes added."""
         groups = range(len(self.model.group_weights)) if group is None else [group]

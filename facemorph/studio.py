@@ -1,0 +1,449 @@
+"""The studio's engine: everything the interactive app does, without a display.
+
+:class:`StudioEngine` runs a capture (or plays a session back) on a worker thread and keeps only the
+newest :class:`Snapshot` for the display. The display polls :meth:`StudioEngine.latest`; a slow display
+therefore skips display frames and never holds up the capture. Commands from the UI (set the neutral,
+add a shape, change the threshold, pause, ...) are queued and applied on the capture thread between
+frames, so the model is never touched by two threads.
+
+Settings persist in a small TOML file (:func:`settings_path`): ``$FACEMORPH_CONFIG`` or
+``$XDG_CONFIG_HOME/facemorph/studio.toml`` (default ``~/.config/facemorph/studio.toml``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .files import atomic_write
+from .tomlfile import read_toml, toml_key, toml_string
+
+log = logging.getLogger(__name__)
+
+#: Longest side of the video image handed to the display (px): the display scales it anyway, and a
+#: 1080p frame would cost more to copy than to draw.
+DISPLAY_IMAGE_PX = 480
+#: Frames of error history kept for the plot.
+HISTORY_FRAMES = 3000
+
+
+@dataclass
+class StudioSettings:
+    """What the studio remembers between runs (units: mm, Hz, px)."""
+
+    threshold_mm: float = 1.0
+    policy: str = "default"
+    groups: str = "three"
+    auto_generate: bool = True
+    filter_min_cutoff: float = 1.0
+    width: int = 1280
+    height: int = 800
+    last_input: str = ""
+
+    def capture_overrides(self) -> dict[str, Any]:
+        return {"threshold_mm": self.threshold_mm, "policy": self.policy, "groups": self.groups,
+                "min_cutoff": self.filter_min_cutoff, "generate": self.auto_generate}
+
+
+def settings_path() -> Path:
+    """Where the studio keeps its settings (see the module doc)."""
+    if os.environ.get("FACEMORPH_CONFIG"):
+        return Path(os.environ["FACEMORPH_CONFIG"])
+    base = Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config")
+    return base / "facemorph" / "studio.toml"
+
+
+def load_settings(path: str | Path | None = None) -> StudioSettings:
+    """Settings from TOML; a missing file gives the defaults. Unknown keys or wrong types raise
+    ``ValueError`` naming the line."""
+    path = Path(path) if path is not None else settings_path()
+    if not path.exists():
+        return StudioSettings()
+    doc = read_toml(path)
+    known = {f.name: f for f in fields(StudioSettings)}
+    doc.check_keys(doc.data, set(known))
+    values = {}
+    defaults = StudioSettings()
+    for key, value in doc.data.items():
+        want = type(getattr(defaults, key))
+        ok = isinstance(value, want) and not (want is not bool and isinstance(value, bool))
+        if want is float and isinstance(value, int) and not isinstance(value, bool):
+            value, ok = float(value), True
+        if not ok:
+            raise doc.error(f"{key} must be {want.__name__}, got {type(value).__name__} {value!r}", key)
+        values[key] = value
+    return StudioSettings(**values)
+
+
+def save_settings(settings: StudioSettings, path: str | Path | None = None) -> Path:
+    path = Path(path) if path is not None else settings_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = ["# facemorph studio settings (written by the app; safe to edit)"]
+    for key, value in asdict(settings).items():
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, str):
+            text = toml_string(value)
+        else:
+            text = repr(value)
+        lines.append(f"{toml_key(key)} = {text}")
+    with atomic_write(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    return path
+
+
+@dataclass
+class Snapshot:
+    """The newest frame, as the display needs it. Arrays are the engine's own copies.
+
+    ``image``: (h, w, 3) RGB uint8 with the landmark mesh drawn, at most ``DISPLAY_IMAGE_PX``;
+    ``captured``: (468, 3) cm, the metric landmarks in the face frame; ``model``: (468, 3) cm, the
+    blendshape reconstruction; ``error_cm``: (468,) per-vertex |captured - model|; ``weights``: (k,);
+    ``names``; ``history_t`` / ``history_mm``: seconds and RMS error (mm) over time; ``added_t``:
+    times at which shapes were added; ``threshold_mm``; ``frame``: index; ``capture_fps``.
+    """
+
+    frame: int
+    time_s: float
+    image: NDArray[np.uint8] | None
+    captured: NDArray[np.float64] | None
+    model: NDArray[np.float64] | None
+    error_cm: NDArray[np.float64] | None
+    weights: NDArray[np.float64]
+    names: list[str]
+    faces: NDArray[np.int64]
+    history_t: NDArray[np.float64]
+    history_mm: NDArray[np.float64]
+    added_t: NDArray[np.float64]
+    threshold_mm: float
+    capture_fps: float
+    retarget: NDArray[np.float64] | None = None
+    retarget_faces: NDArray[np.int64] | None = None
+    status: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+class StudioEngine:
+    """Capture or playback on a worker thread, commands in, snapshots out (see the module doc).
+
+    Parameters
+    ----------
+    source : ``cam:N``, a clip, an image folder, an image, or a session ``.npz`` (played back).
+    settings : :class:`StudioSettings`.
+    on_snapshot : called (on the worker thread) after each new snapshot; the app uses it to post an
+        update to the UI thread. Keep it cheap.
+    """
+
+    def __init__(self, source: str, settings: StudioSettings | None = None,
+                 on_snapshot: Callable[[], None] | None = None, realtime: bool = True) -> None:
+        self.source = str(source)
+        self.settings = settings or StudioSettings()
+        self.on_snapshot = on_snapshot
+        self.realtime = realtime
+        self._commands: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._running = threading.Event()
+        self._running.set()
+        self._step = threading.Event()
+        self._lock = threading.Lock()
+        self._latest: Snapshot | None = None
+        self._history: deque[tuple[float, float]] = deque(maxlen=HISTORY_FRAMES)
+        self._thread: threading.Thread | None = None
+        self._times: deque[float] = deque(maxlen=30)
+        self.session = None  # the capture's session at the end (or the played one)
+        self.error: BaseException | None = None
+        self._cap = None
+        self._retarget = None
+        self.done = threading.Event()
+        self.playback = self.source.endswith(".npz")
+
+    # --- life cycle ---------------------------------------------------------------------------------
+
+    def start(self) -> StudioEngine:
+        self._thread = threading.Thread(target=self._run, name="facemorph-studio", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self._running.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def latest(self) -> Snapshot | None:
+        with self._lock:
+            return self._latest
+
+    # --- commands (any thread) ----------------------------------------------------------------------
+
+    def pause(self) -> None:
+        self._running.clear()
+
+    def play(self) -> None:
+        self._running.set()
+
+    def step(self) -> None:
+        self._step.set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    def command(self, name: str, *args: Any) -> None:
+        """Queue one of: ``set_neutral``, ``add_shape`` (group index or None), ``auto`` (bool),
+        ``threshold`` (mm), ``filter`` (One-Euro minimum cut-off, Hz), ``delete`` (shape index), ``rename``
+        (index, name)."""
+        self._commands.put((name, args))
+
+    def set_retarget(self, model) -> None:
+        """A target rig (BlendshapeModel with the source's shape names) animated with the capture."""
+        self._retarget = model
+
+    # --- the worker ---------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            if self.playback:
+                self._play_session()
+            else:
+                self._capture()
+        except BaseException as exc:
+            log.exception("studio: %s", exc)
+            self.error = exc
+        finally:
+            self.done.set()
+            if self.on_snapshot is not None:
+                self.on_snapshot()
+
+    def _wait_if_paused(self) -> bool:
+        """Block while paused (a step lets one frame through); False when stopping."""
+        while not self._running.is_set() and not self._stop.is_set():
+            if self._step.wait(0.05):
+                self._step.clear()
+                return True
+        return not self._stop.is_set()
+
+    def _capture(self) -> None:
+        from .capture import CaptureSettings, capture
+
+        settings = CaptureSettings(**self.settings.capture_overrides(), live=self.source.startswith("cam:"))
+        self.session = capture(self.source, None, settings, stop=self._stop, on_frame=self._on_frame)
+
+    def _apply_commands(self, cap) -> None:
+        gen = cap.generator
+        while True:
+            try:
+                name, args = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if name == "auto":
+                self.settings.auto_generate = cap.settings.generate = bool(args[0])
+                if gen is not None:
+                    gen.generate = bool(args[0])
+            elif name == "set_neutral" and cap.last_metric is not None:
+                cap.set_neutral(cap.last_metric)
+                self._history.clear()
+            elif name == "filter":  # One-Euro minimum cut-off, Hz: lower is smoother
+                self.settings.filter_min_cutoff = float(args[0])
+                cap.filter.min_cutoff = float(args[0])
+            elif name == "threshold":
+                self.settings.threshold_mm = float(args[0])
+                cap.settings.threshold_mm = float(args[0])
+                if gen is not None:
+                    gen.settings.threshold_mm = float(args[0])
+            elif gen is None:
+                log.info("studio: %s waits for the neutral", name)
+            elif name == "add_shape" and cap.last_metric is not None:
+                gen.add_from_frame(cap.last_metric, args[0] if args else None)
+                gen.added_at.append(len(cap._rows["timestamps"]) - 1)
+            elif name == "delete" and 0 <= int(args[0]) < gen.model.n_shapes:
+                gen.remove_shapes([int(args[0])])
+            elif name == "rename" and 0 <= int(args[0]) < gen.model.n_shapes:
+                gen.model.names[int(args[0])] = str(args[1])
+
+    def _on_frame(self, cap, item) -> None:
+        self._cap = cap
+        self._apply_commands(cap)
+        rows = cap._rows
+        t = rows["timestamps"][-1]
+        if rows["found"][-1] and np.isfinite(rows["rms_mm"][-1]):
+            self._history.append((t, float(rows["rms_mm"][-1])))
+        gen = cap.generator
+        model = gen.model if gen is not None else None
+        captured = cap.last_metric if rows["found"][-1] else None
+        recon = err = None
+        weights = np.zeros(0)
+        if gen is not None and cap.last_fit is not None and captured is not None:
+            weights = np.asarray(cap.last_fit.weights)
+            if len(weights) == model.n_shapes:
+                recon = model.evaluate(weights)
+                err = np.linalg.norm(captured - recon, axis=1)
+        added = np.asarray(rows["timestamps"], np.float64)[np.asarray(gen.added_at, np.int64)] if gen and len(
+            gen.added_at) else np.zeros(0)
+        status = "calibrating the neutral" if gen is None else ""
+        self._publish(len(rows["timestamps"]) - 1, t, item.frame.image, item.landmarks, captured, recon, err,
+                      weights, list(model.names) if model else [], added, status)
+        if not self._wait_if_paused():
+            return
+        if self.realtime and not self.source.startswith("cam:"):
+            self._pace(t)
+
+    def _pace(self, t: float) -> None:
+        """Files play at their own rate (as a camera would deliver them)."""
+        now = time.monotonic()
+        if not hasattr(self, "_t0") or t < self._t_first:
+            self._t0, self._t_first = now, t
+        wait = (t - self._t_first) - (now - self._t0)
+        if wait > 0:
+            self._stop.wait(min(wait, 1.0))
+
+    def _publish(self, frame: int, t: float, image, landmarks, captured, recon, err, weights, names, added,
+                 status: str) -> None:
+        import cv2
+
+        from .canonical import load_canonical_face
+        from .preview import draw_landmarks, mesh_edges
+
+        face = load_canonical_face()
+        img = None
+        if image is not None:
+            h, w = image.shape[:2]
+            scale = min(1.0, DISPLAY_IMAGE_PX / max(h, w))
+            small = cv2.resize(image, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) \
+                if scale < 1 else image.copy()
+            img = small
+            if landmarks is not None and np.isfinite(landmarks[0, 0]):
+                img = draw_landmarks(small, np.asarray(landmarks, np.float64) * scale, mesh_edges(face.faces))
+        retarget = None
+        if self._retarget is not None and len(weights):
+            w = np.zeros(self._retarget.n_shapes)
+            index = {n: i for i, n in enumerate(names)}
+            for j, n in enumerate(self._retarget.names):
+                if n in index:
+                    w[j] = weights[index[n]]
+            retarget = self._retarget.evaluate(w)
+        now = time.monotonic()
+        self._times.append(now)
+        fps = (len(self._times) - 1) / (self._times[-1] - self._times[0]) if len(self._times) > 1 and \
+            self._times[-1] > self._times[0] else 0.0
+        hist = np.asarray(self._history, np.float64).reshape(-1, 2)
+        snap = Snapshot(frame, t, img, None if captured is None else np.array(captured),
+                        recon, err, np.array(weights, np.float64), names, face.faces, hist[:, 0], hist[:, 1],
+                        np.asarray(added, np.float64), self.settings.threshold_mm, fps,
+                        retarget, None if self._retarget is None else self._retarget.faces, status)
+        with self._lock:
+            self._latest = snap
+        if self.on_snapshot is not None:
+            self.on_snapshot()
+
+    def _play_session(self) -> None:
+        from .session import Session
+
+        s = Session.load(self.source)
+        self.session = s
+        model = s.model
+        added = s.timestamps[s.added_at[s.added_at < s.n_frames]] if len(s.added_at) else np.zeros(0)
+        t_prev = None
+        i = 0
+        while not self._stop.is_set():
+            if i >= s.n_frames:
+                i = 0  # loop, like a player
+                self._history.clear()
+                t_prev = None
+            self._apply_session_commands(s)
+            found = bool(s.found[i])
+            recon = model.evaluate(np.nan_to_num(s.weights[i])) if found else None
+            captured = None
+            err = None
+            if s.metric is not None and found and np.isfinite(s.metric[i]).all():
+                captured = s.metric[i].astype(np.float64)
+                err = np.linalg.norm(captured - recon, axis=1)
+            if found and np.isfinite(s.rms_mm[i]):
+                self._history.append((float(s.timestamps[i]), float(s.rms_mm[i])))
+            lm = s.landmarks[i] if s.landmarks is not None else None
+            image = None
+            if lm is not None:
+                w, h = s.image_size if s.image_size[0] else (640, 480)
+                image = np.full((h, w, 3), 40, np.uint8)
+            self._publish(i, float(s.timestamps[i]), image, lm, captured if captured is not None else recon,
+                          recon, err if err is not None else (np.zeros(model.n_vertices) if found else None),
+                          np.nan_to_num(s.weights[i]) if found else np.zeros(model.n_shapes), list(model.names),
+                          added, "playback" + ("" if s.metric is not None else " (no landmarks kept: "
+                                               "the model is shown)"))
+            if not self._wait_if_paused():
+                break
+            if self.realtime and t_prev is not None:
+                self._stop.wait(max(0.0, min(float(s.timestamps[i]) - t_prev, 0.5)))
+            t_prev = float(s.timestamps[i])
+            i += 1
+
+    def _apply_session_commands(self, s) -> None:
+        while True:
+            try:
+                name, args = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if name == "rename" and 0 <= int(args[0]) < s.model.n_shapes:
+                s.model.names[int(args[0])] = str(args[1])
+            else:
+                log.info("studio: %s needs a live capture, not a played session", name)
+
+    # --- results --------------------------------------------------------------------------------------
+
+    def current_model(self):
+        """The model as it stands (None before the neutral is set)."""
+        if self.playback:
+            return self.session.model if self.session is not None else None
+        gen = self._cap.generator if self._cap is not None else None
+        return gen.model if gen is not None else None
+
+    def current_session(self):
+        """The session as it stands (capture: built from the running capture; playback: the file)."""
+        if self._cap is not None and not self.playback:
+            return self._cap.session()
+        return self.session
+
+    def export(self, path: str | Path) -> Path:
+        """Write the current session (.npz), a GLB or a CSV, by the file's suffix."""
+        from .export import write_csv, write_glb
+
+        path = Path(path)
+        s = self.current_session()
+        if s is None:
+            raise ValueError("export: nothing captured yet")
+        suffix = path.suffix.lower()
+        if suffix == ".npz":
+            return s.save(path)
+        if suffix in (".glb", ".gltf"):
+            return write_glb(path, s.model, s.weights, s.timestamps, s.pose)
+        if suffix == ".csv":
+            return write_csv(path, s)
+        raise ValueError(f"{path}: expected .npz (session), .glb or .csv")
+
+
+def load_retarget(path: str | Path, source_model=None):
+    """A target for the studio's retarget view: a rig with the source's shape names (an ``.npz`` made
+    by ``facemorph transfer``), or any mesh, onto which ``source_model``'s shapes are transferred
+    with automatic correspondences."""
+    from .retarget.rigs import correspondences, load_mesh_cm, load_rig, transfer_model
+
+    path = Path(path)
+    if path.suffix.lower() == ".npz":
+        return load_rig(path)
+    if source_model is None:
+        raise ValueError("load a target mesh once the capture has a model")
+    v, f, _ = load_mesh_cm(path)
+    si, ti, _ = correspondences(source_model, v, f)
+    model, _ = transfer_model(source_model, v, f, si, ti)
+    return model

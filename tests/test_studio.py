@@ -1,0 +1,154 @@
+"""The studio: its engine (no display), its settings file, and the Open3D window under Xvfb."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from facemorph.blendshapes import BlendshapeModel
+from facemorph.canonical import load_canonical_face
+from facemorph.session import Session
+from facemorph.studio import StudioEngine, StudioSettings, load_settings, save_settings
+from facemorph.synthetic import expression_fields
+
+#: Offset (cm) given to the subject's left half of the captured mesh: past the 1 cm end of the scale,
+#: so that half must show the scale's red, the other half (no error) its dark blue.
+KNOWN_ERROR_CM = 1.5
+
+
+def _session(frames: int = 60) -> Session:
+    face = load_canonical_face()
+    fields = expression_fields()
+    names = list(fields)[:3]
+    model = BlendshapeModel(face.vertices, face.faces, np.ones((1, 468)), ["face"], np.stack([fields[n] for n in names]),
+                            names, np.zeros(3, np.int64))
+    t = np.arange(frames) / 30.0
+    w = (0.5 + 0.5 * np.sin(t[:, None] * [3.0, 5.0, 7.0])).astype(np.float32)
+    recon = model.evaluate(w.astype(np.float64))
+    metric = recon.copy()
+    metric[:, face.vertices[:, 0] > 0.5, 2] += KNOWN_ERROR_CM
+    nan = np.full(frames, 0.3)
+    s = Session(model, t, np.ones(frames, bool), w, np.tile(np.eye(4), (frames, 1, 1)), nan, nan, nan,
+                np.zeros((frames, 1)), added_at=np.array([10, 30]), metric=metric.astype(np.float32),
+                image_size=(640, 480))
+    return s
+
+
+def test_settings_round_trip_and_errors(tmp_path):
+    path = tmp_path / "studio.toml"
+    s = StudioSettings(threshold_mm=0.7, policy="paper", auto_generate=False, last_input='clip "a".mp4')
+    save_settings(s, path)
+    assert load_settings(path) == s
+    assert load_settings(tmp_path / "missing.toml") == StudioSettings()
+    path.write_text("threshold_mm = 1.0\ncolour = 'red'\n")
+    with pytest.raises(ValueError, match="line 2: unknown key 'colour'"):
+        load_settings(path)
+    path.write_text("threshold_mm = 1.0\n\nauto_generate = 3\n")
+    with pytest.raises(ValueError, match="line 3: auto_generate must be bool"):
+        load_settings(path)
+    path.write_text("threshold_mm = [\n")
+    with pytest.raises(ValueError, match="TOML syntax error"):
+        load_settings(path)
+
+
+def _wait(pred, timeout: float = 60.0) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            raise AssertionError("timed out")
+        time.sleep(0.02)
+
+
+def test_engine_plays_a_session_and_reports_errors(tmp_path):
+    path = _session().save(tmp_path / "s.npz")
+    seen = []
+    eng = StudioEngine(str(path), realtime=False, on_snapshot=lambda: seen.append(1)).start()
+    try:
+        _wait(lambda: eng.latest() is not None and eng.latest().frame >= 20)
+        snap = eng.latest()
+        assert snap.captured.shape == (468, 3) and snap.model.shape == (468, 3)
+        left = load_canonical_face().vertices[:, 0] > 0.5
+        assert np.allclose(snap.error_cm[left], KNOWN_ERROR_CM, atol=1e-5) and np.allclose(snap.error_cm[~left], 0,
+                                                                                            atol=1e-5)
+        assert len(snap.history_mm) >= 20 and list(snap.added_t) == pytest.approx([10 / 30, 1.0])
+        eng.pause()
+        time.sleep(0.1)
+        frozen = eng.latest().frame
+        time.sleep(0.2)
+        assert eng.latest().frame == frozen
+        eng.step()
+        _wait(lambda: eng.latest().frame != frozen)
+        eng.command("rename", 0, "jaw")
+        eng.play()
+        _wait(lambda: eng.latest().names[0] == "jaw")
+        out = eng.export(tmp_path / "x.glb")
+        assert out.stat().st_size > 0
+    finally:
+        eng.stop()
+    assert seen
+
+
+def test_engine_capture_commands(tmp_path):
+    """A real capture on the demo clip: threshold, automatic generation off, add a shape by hand,
+    set the neutral, delete a shape."""
+    from facemorph.demo import make_demo_clip, write_clip
+
+    clip = write_clip(tmp_path / "clip.mp4", make_demo_clip())
+    eng = StudioEngine(str(clip), StudioSettings(auto_generate=False), realtime=False)
+    eng.start()
+    try:
+        _wait(lambda: eng.current_model() is not None and eng.latest() is not None and eng.latest().model is not None,
+              120)
+        eng.pause()
+        assert eng.current_model().n_shapes == 0  # generation off: no shape appeared by itself
+        eng.command("threshold", 0.5)
+        eng.command("add_shape", None)  # one per group (three groups)
+        eng.step()
+        _wait(lambda: eng.current_model().n_shapes == 3)
+        assert eng._cap.settings.threshold_mm == 0.5 and eng._cap.generator.settings.threshold_mm == 0.5
+        eng.command("delete", 0)
+        eng.step()
+        _wait(lambda: eng.current_model().n_shapes == 2)
+        eng.command("set_neutral")
+        eng.step()
+        _wait(lambda: eng.current_model().n_shapes == 0)
+    finally:
+        eng.stop()
+    assert eng.error is None
+
+
+XVFB = shutil.which("xvfb-run")
+
+
+@pytest.mark.skipif(XVFB is None, reason="xvfb-run is not installed (scripts/install_system_packages.sh)")
+def test_studio_window_screenshot(tmp_path):
+    """facemorph studio SESSION --screenshot out.png --quit-after 5 under Xvfb at 1280x800."""
+    session = _session(300).save(tmp_path / "s.npz")
+    shot = tmp_path / "shot.png"
+    env_cfg = tmp_path / "studio.toml"
+    cmd = [XVFB, "-a", "-s", "-screen 0 1280x800x24", sys.executable, "-m", "facemorph.cli", "studio", str(session),
+           "--screenshot", str(shot), "--quit-after", "5", "--settings", str(env_cfg)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    import cv2
+
+    img = cv2.cvtColor(cv2.imread(str(shot)), cv2.COLOR_BGR2RGB).astype(int)
+    assert img.shape == (800, 1280, 3)
+    from facemorph_studio.app import BAR_W, LEFT_W, RIGHT_W
+
+    view = img[60:740, LEFT_W + 10 : 1280 - RIGHT_W - BAR_W - 12]
+    background = np.median(view.reshape(-1, 3), axis=0)
+    not_bg = np.abs(view - background).sum(axis=2) > 60
+    assert not_bg.mean() > 0.05  # the meshes are drawn
+    r, g, b = view[..., 0], view[..., 1], view[..., 2]
+    red = (r > 90) & (r > 2 * g) & (r > 2 * b)  # the left half: 1.5 cm, the top of the scale
+    blue = (b > 90) & (b > 2 * r) & (b > 1.5 * g)  # the other half: no error
+    assert red.mean() > 0.01 and blue.mean() > 0.01
+    bar = img[40:340, 1280 - RIGHT_W - BAR_W - 4 : 1280 - RIGHT_W]
+    assert ((bar[..., 0] > 150) & (bar[..., 2] < 80)).any() and ((bar[..., 2] > 100) & (bar[..., 0] < 60)).any()
+    assert env_cfg.exists()  # settings persisted on exit
