@@ -25,8 +25,8 @@ def _session(frames: int = 60) -> Session:
     face = load_canonical_face()
     fields = expression_fields()
     names = list(fields)[:3]
-    model = BlendshapeModel(face.vertices, face.faces, np.ones((1, 468)), ["face"], np.stack([fields[n] for n in names]),
-                            names, np.zeros(3, np.int64))
+    model = BlendshapeModel(face.vertices, face.faces, np.ones((1, 468)), ["face"],
+                            np.stack([fields[n] for n in names]), names, np.zeros(3, np.int64))
     t = np.arange(frames) / 30.0
     w = (0.5 + 0.5 * np.sin(t[:, None] * [3.0, 5.0, 7.0])).astype(np.float32)
     recon = model.evaluate(w.astype(np.float64))

@@ -237,7 +237,7 @@ class StudioWindow:
         self.scene.setup_camera(CAMERA_FOV_DEG, box, centre)
         half = np.tan(np.radians(CAMERA_FOV_DEG) / 2)
         dist = max(12.0 / half, (right - left) / 2 / (half * max(aspect, 1e-3))) + 6.0
-        self.scene.look_at(centre, centre + [0.0, 0.0, dist], [0.0, 1.0, 0.0])
+        self.scene.look_at(centre, centre + np.array([0.0, 0.0, dist]), [0.0, 1.0, 0.0])
         self._framed = (round(aspect, 2), retarget)
 
     # --- engine ---------------------------------------------------------------------------------------
@@ -291,7 +291,8 @@ class StudioWindow:
         from facemorph.render import error_colours
 
         if snap.captured is not None and snap.error_cm is not None:
-            self._mesh("captured", snap.captured - [SIDE_BY_SIDE_CM / 2, 0, 0], snap.faces, error_colours(snap.error_cm))
+            shift = np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0])
+            self._mesh("captured", snap.captured - shift, snap.faces, error_colours(snap.error_cm))
         model = snap.model
         if model is not None and self._solo is not None and eng.current_model() is not None:
             m = eng.current_model()
@@ -300,7 +301,8 @@ class StudioWindow:
                 w[self._solo] = 1.0
                 model = m.evaluate(w)
         if model is not None:
-            self._mesh("model", model + [SIDE_BY_SIDE_CM / 2, 0, 0], snap.faces, np.full((len(model), 3), 0.78))
+            self._mesh("model", model + np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0]), snap.faces,
+                       np.full((len(model), 3), 0.78))
         if snap.retarget is not None:
             if not self._framed[1]:
                 self._setup_camera(self._aspect, True)
