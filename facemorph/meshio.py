@@ -50,7 +50,10 @@ def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         raise ValueError(f"{path}: not a readable OBJ ({exc})") from None
     if not verts:
         raise ValueError(f"{path}: no vertices")
-    v = np.loadtxt(verts, dtype=np.float64, usecols=(0, 1, 2), ndmin=2)
+    try:
+        v = np.loadtxt(verts, dtype=np.float64, usecols=(0, 1, 2), ndmin=2)
+    except ValueError as exc:
+        raise ValueError(f"{path}: bad vertex line ({exc})") from None
     f = np.asarray(faces, np.int64).reshape(-1, 3)
     if f.size:
         f = np.where(f < 0, f + len(v), f - 1)  # OBJ: 1-based, negative = relative
