@@ -148,9 +148,10 @@ def test_groups_toml(tmp_path, face):
     bad.write_text("[groups.top]\nvertices = [10,, 151]\n")
     with pytest.raises(ValueError, match=r"bad.toml.*line"):
         load_groups_toml(bad, face.vertices, face.faces)
-    for text, msg in [("[other]\nx = 1\n", "unknown top-level"), ("[groups.a]\nverts = [1]\n", "only the key"),
-                      ("[groups.a]\nvertices = ['x']\n", "list of integers"),
-                      ("[groups.a]\nvertices = [9999]\n", r"in \[0, 468\)")]:
+    for text, msg in [("[other]\nx = 1\n", "line 1: unknown key 'other'"),
+                      ("[groups.a]\nverts = [1]\n", "line 2: unknown key 'verts' in \\[groups.a\\]"),
+                      ("[groups.a]\n\nvertices = ['x']\n", "line 3: group 'a': 'vertices' must be a non-empty list"),
+                      ("[groups.a]\nvertices = [9999]\n", r"line 2: group 'a': vertex indices must be in \[0, 468\)")]:
         bad.write_text(text)
         with pytest.raises(ValueError, match=msg):
             load_groups_toml(bad, face.vertices, face.faces)

@@ -15,13 +15,13 @@ nose and cheeks; mouth and jaw).
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..canonical import NUM_VERTICES, load_canonical_face
+from ..tomlfile import read_toml
 
 PRESETS = ("none", "halves", "three", "five")
 #: Harmonic weights under this are dropped (then renormalised): compact support, soft boundaries.
@@ -105,31 +105,27 @@ def load_groups_toml(path: str | Path, vertices: NDArray[np.float64], faces: NDA
 
     Errors name the file and the line (TOML syntax), or the group and the problem.
     """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-    unknown = set(data) - {"groups"}
-    if unknown:
-        raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}; expected [groups.NAME] tables")
+    doc = read_toml(path)
+    path = doc.path
+    data = doc.data
+    doc.check_keys(data, {"groups"})
     groups = data.get("groups")
     if not isinstance(groups, dict) or not groups:
-        raise ValueError(f"{path}: expected at least one [groups.NAME] table")
+        raise doc.error("expected at least one [groups.NAME] table", "groups")
     n = len(vertices)
     names, cores = [], []
     for name, table in groups.items():
-        if not isinstance(table, dict) or set(table) - {"vertices"}:
-            raise ValueError(f"{path}: group {name!r}: expected only the key 'vertices', got {sorted(table)}")
+        if not isinstance(table, dict):
+            raise doc.error(f"group {name!r}: expected a table with the key 'vertices'", "groups", name)
+        doc.check_keys(table, {"vertices"}, "groups", name)
         idx = table.get("vertices")
         if not isinstance(idx, list) or not idx or not all(isinstance(i, int) and not isinstance(i, bool) for i in idx):
-            raise ValueError(f"{path}: group {name!r}: 'vertices' must be a non-empty list of integers")
+            raise doc.error(f"group {name!r}: 'vertices' must be a non-empty list of integers", "groups", name,
+                            "vertices")
         arr = np.asarray(idx, np.int64)
         if arr.min() < 0 or arr.max() >= n:
-            raise ValueError(f"{path}: group {name!r}: vertex indices must be in [0, {n}), "
-                             f"got {arr.min()}..{arr.max()}")
+            raise doc.error(f"group {name!r}: vertex indices must be in [0, {n}), got {arr.min()}..{arr.max()}",
+                            "groups", name, "vertices")
         names.append(str(name))
         cores.append(np.unique(arr))
     try:
