@@ -460,11 +460,6 @@ class StudioWindow:
 
     # --- screenshot and exit --------------------------------------------------------------------------------
 
-    def tick(self) -> bool:
-        """Called by the app's tick loop: quit-after and screenshot."""
-        self._maybe_screenshot()
-        return False
-
     def _maybe_screenshot(self) -> None:
         if self.quit_after is None or self._shot_done or time.monotonic() - self._t_open < self.quit_after:
             return
