@@ -19,7 +19,7 @@ import queue
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -106,6 +106,119 @@ class _Item:
     landmarks_s: float
 
 
+class _Rows:
+    """The per-frame results, in fixed-size blocks of numpy columns: about
+    ``8 + 1 + 4 k + 128 + 32 + 8 g`` bytes a frame (an hour at 30 fps with 60 shapes: ~45 MB), where
+    lists of small arrays cost five times that. Blocks are never copied or freed while capturing, so
+    memory grows by exactly the rows written (a doubling array's freed copies stay in the allocator's
+    heap). Widths grow with the model: a block made before a shape existed has no column for it
+    (read back as NaN). ``fitted`` marks rows with a fit (the others have no face, or wait for the
+    neutral)."""
+
+    SCALARS = ("timestamps", "rms_mm", "max_mm", "sse_cm2", "signal_mm")
+    BLOCK = 4096
+
+    def __init__(self) -> None:
+        self.n = 0
+        self._blocks: list[dict[str, NDArray]] = []
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _new_block(self, k: int, g: int) -> dict[str, NDArray]:
+        b = self.BLOCK
+        block = {key: np.full(b, np.nan) for key in self.SCALARS}
+        block["found"] = np.zeros(b, bool)
+        block["fitted"] = np.zeros(b, bool)
+        block["pose"] = np.full((b, 4, 4), np.nan)
+        block["weights"] = np.full((b, k), np.nan, np.float32)
+        block["group_rms_mm"] = np.full((b, g), np.nan)
+        return block
+
+    def _slot(self, row: int) -> tuple[dict[str, NDArray], int]:
+        return self._blocks[row // self.BLOCK], row % self.BLOCK
+
+    def _widen(self, block: dict[str, NDArray], key: str, width: int) -> NDArray:
+        col = block[key]
+        if col.shape[1] < width:
+            wide = np.full((len(col), width), np.nan, col.dtype)
+            wide[:, : col.shape[1]] = col
+            block[key] = col = wide
+        return col
+
+    def append(self, t: float, found: bool) -> int:
+        if self.n == len(self._blocks) * self.BLOCK:
+            last = self._blocks[-1] if self._blocks else None
+            k = last["weights"].shape[1] if last else 0
+            g = last["group_rms_mm"].shape[1] if last else 1
+            self._blocks.append(self._new_block(k, g))
+        block, i = self._slot(self.n)
+        block["timestamps"][i] = t
+        block["found"][i] = found
+        self.n += 1
+        return self.n - 1
+
+    def set_fit(self, row: int, res, pose: NDArray[np.float64]) -> None:
+        block, i = self._slot(row)
+        w, g = np.asarray(res.weights), np.asarray(res.group_rms_mm)
+        col = self._widen(block, "weights", len(w))
+        col[i] = np.nan
+        col[i, : len(w)] = w
+        col = self._widen(block, "group_rms_mm", len(g))
+        col[i] = np.nan
+        col[i, : len(g)] = g
+        block["pose"][i] = pose
+        block["rms_mm"][i], block["max_mm"][i], block["sse_cm2"][i] = res.rms_mm, res.max_mm, res.sse_cm2
+        block["fitted"][i] = True
+
+    def set(self, key: str, row: int, value) -> None:
+        block, i = self._slot(row)
+        block[key][i] = value
+
+    def get(self, key: str, row):
+        """One row's value, or several rows' (an index array)."""
+        rows = np.asarray(row)
+        if rows.ndim == 0:
+            block, i = self._slot(int(rows))
+            return block[key][i]
+        return self[key][rows]
+
+    def last(self, key: str):
+        return self.get(key, self.n - 1)
+
+    def __getitem__(self, key: str) -> NDArray:
+        """The whole column for the filled rows (a new array; NaN where a block lacks a column)."""
+        if not self._blocks:
+            proto = self._new_block(0, 1)[key]
+            return proto[:0].copy()
+        parts = [b[key] for b in self._blocks]
+        if parts[0].ndim == 2 and key in ("weights", "group_rms_mm"):
+            width = max(p.shape[1] for p in parts)
+            parts = [p if p.shape[1] == width else np.pad(p, ((0, 0), (0, width - p.shape[1])),
+                                                          constant_values=np.nan) for p in parts]
+        return np.concatenate(parts)[: self.n]
+
+    def load(self, s: Session) -> None:
+        """Start from a saved session's rows (resume)."""
+        k = s.model.n_shapes
+        fitted = s.found & np.isfinite(s.weights).all(axis=1) if k else s.found.copy()
+        for row in range(s.n_frames):
+            self.append(float(s.timestamps[row]), bool(s.found[row]))
+        for start in range(0, s.n_frames, self.BLOCK):
+            block = self._blocks[start // self.BLOCK]
+            sl = slice(start, min(start + self.BLOCK, s.n_frames))
+            n = sl.stop - sl.start
+            self._widen(block, "weights", k)[:n, :k] = s.weights[sl]
+            g = s.group_rms_mm.shape[1]
+            self._widen(block, "group_rms_mm", g)[:n, :g] = s.group_rms_mm[sl]
+            block["pose"][:n] = s.pose[sl]
+            block["fitted"][:n] = fitted[sl]
+            for key in ("rms_mm", "max_mm", "sse_cm2"):
+                block[key][:n] = getattr(s, key)[sl]
+            if s.signal_mm is not None:
+                block["signal_mm"][:n] = s.signal_mm[sl]
+
+
 class _FrameStore:
     """Metric landmarks of every frame, spilled to a temporary file: bounded memory on long takes."""
 
@@ -117,12 +230,18 @@ class _FrameStore:
         self._file.write(np.asarray(metric, np.float32).tobytes())
         self.count += 1
 
-    def read(self) -> NDArray[np.float32]:
+    def blocks(self, size: int = 1024) -> Iterator[NDArray[np.float32]]:
+        """The stored frames in order, ``size`` at a time: an hour's take (~600 MB) never sits in memory."""
         self._file.flush()
         self._file.seek(0)
-        data = np.frombuffer(self._file.read(), np.float32)
-        self._file.seek(0, 2)
-        return data.reshape(self.count, NUM_VERTICES, 3)
+        frame_bytes = NUM_VERTICES * 3 * 4
+        try:
+            for start in range(0, self.count, size):
+                n = min(size, self.count - start)
+                data = np.frombuffer(self._file.read(n * frame_bytes), np.float32)
+                yield data.reshape(n, NUM_VERTICES, 3)
+        finally:
+            self._file.seek(0, 2)
 
     def close(self) -> None:
         self._file.close()
@@ -209,11 +328,9 @@ class Capture:
         self.generator: AutoGenerator | None = None
         self.neutral_frames = np.zeros(0, np.int64)
         self._pending: list[tuple[int, NDArray[np.float32], float]] = []  # (row, image landmarks, t) before neutral
-        self._rows: dict[str, list] = {k: [] for k in ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm",
-                                                       "sse_cm2", "group_rms_mm")}
+        self._rows = _Rows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
-        self._signal: dict[int, float] = {}
         self._metric_rows: list[int] = []
         self._store: _FrameStore | None = None
         self._neutral_fixed: NDArray[np.float64] | None = None
@@ -239,13 +356,10 @@ class Capture:
 
     def _resume(self, s: Session) -> None:
         self._neutral_fixed = s.model.neutral
-        for k in self._rows:
-            self._rows[k] = list(getattr(s, k))
+        self._rows.load(s)
         self.image_size = s.image_size
         self.neutral_frames = s.neutral_frames
         self.offset_t = float(s.timestamps[-1]) + 1e-3 if s.n_frames else 0.0
-        if s.signal_mm is not None:
-            self._signal = {i: float(v) for i, v in enumerate(s.signal_mm) if np.isfinite(v)}
         self._start_generator(s.model)
         self.generator.added_at = [int(i) for i in s.added_at]
         if s.landmarks is not None:
@@ -261,17 +375,10 @@ class Capture:
     # --- per frame --------------------------------------------------------------------------------
 
     def _record(self, t: float, found: bool, res=None, pose=None) -> int:
-        k = self.generator.model.n_shapes if self.generator else 0
-        g = len(self.generator.model.group_weights) if self.generator else 1
-        r = self._rows
-        r["timestamps"].append(t)
-        r["found"].append(found)
-        r["weights"].append(res.weights.astype(np.float32) if res is not None else np.full(k, np.nan, np.float32))
-        r["pose"].append(pose if pose is not None else np.full((4, 4), np.nan))
-        for key, attr in (("rms_mm", "rms_mm"), ("max_mm", "max_mm"), ("sse_cm2", "sse_cm2")):
-            r[key].append(getattr(res, attr) if res is not None else np.nan)
-        r["group_rms_mm"].append(res.group_rms_mm if res is not None else np.full(g, np.nan))
-        return len(r["timestamps"]) - 1
+        row = self._rows.append(t, found)
+        if res is not None:
+            self._rows.set_fit(row, res, pose)
+        return row
 
     def _geometry_for(self, width: int, height: int, reference=None) -> FaceGeometry:
         return FaceGeometry(width, height, self.settings.fov_deg, reference=reference)
@@ -313,17 +420,14 @@ class Capture:
 
     def _fit(self, metric: NDArray[np.float64], pose: NDArray[np.float64], t: float, row: int | None = None) -> None:
         gen = self.generator
-        index = len(self._rows["timestamps"]) if row is None else row
+        index = len(self._rows) if row is None else row
         res = gen.step(metric, index)
         self.last_metric, self.last_fit = metric, res
         if row is None:
             row = self._record(t, True, res, pose)
         else:
-            self._rows["weights"][row] = res.weights.astype(np.float32)
-            self._rows["pose"][row] = pose
-            for key in ("rms_mm", "max_mm", "sse_cm2", "group_rms_mm"):
-                self._rows[key][row] = getattr(res, key)
-        self._signal[row] = gen.last_signal_mm
+            self._rows.set_fit(row, res, pose)
+        self._rows.set("signal_mm", row, gen.last_signal_mm)
         if self.settings.keep_landmarks:
             self._metric_keep[row] = np.asarray(metric, np.float32)
         if self.settings.refit:
@@ -340,7 +444,7 @@ class Capture:
         self._neutral_fixed = model.neutral
         self._pending.clear()
         self._start_generator(model)
-        self.neutral_frames = np.array([len(self._rows["timestamps"]) - 1], np.int64)
+        self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
         if self._store is not None:  # old frames were fitted against another neutral: no refit for them
             self._store.close()
             self._store = None
@@ -352,7 +456,7 @@ class Capture:
             return True
         spec = self.settings.neutral
         if spec.lstrip("-").isdigit():
-            return len(self._rows["timestamps"]) > int(spec)
+            return len(self._rows) > int(spec)
         span = self._pending[-1][2] - self._pending[0][2]
         return span >= self.settings.neutral_seconds
 
@@ -398,12 +502,11 @@ class Capture:
         if self.settings.refit and self._store is not None and self._store.count:
             solver = self.generator.solver
             solver.reset()
-            metric = self._store.read()
-            for row, m in zip(self._metric_rows, metric, strict=True):
-                res = solver.fit(m.astype(np.float64))
-                self._rows["weights"][row] = res.weights.astype(np.float32)
-                for key in ("rms_mm", "max_mm", "sse_cm2", "group_rms_mm"):
-                    self._rows[key][row] = getattr(res, key)
+            rows = iter(self._metric_rows)
+            for block in self._store.blocks():
+                for m in block:
+                    row = next(rows)
+                    self._rows.set_fit(row, solver.fit(m.astype(np.float64)), self._rows.get("pose", row))
 
     def session(self) -> Session:
         """The session as it stands (used for autosaves and at the end)."""
@@ -415,33 +518,29 @@ class Capture:
                                     group_names=["face"])
         k, g = model.n_shapes, len(model.group_weights)
         r = self._rows
-        t = len(r["timestamps"])
+        t = len(r)
         weights = np.full((t, k), np.nan, np.float32)
-        for i, (wrow, found) in enumerate(zip(r["weights"], r["found"], strict=True)):
-            if found and len(wrow) and np.isfinite(wrow).all():
-                weights[i] = 0.0
-                weights[i, : min(k, len(wrow))] = wrow[:k]
+        fitted = r["fitted"] & r["found"]
+        have = r["weights"][:, :k]
+        # a shape added later has weight 0 (it did not exist) on the rows fitted before it
+        weights[fitted, : have.shape[1]] = np.nan_to_num(have[fitted], nan=0.0)
+        weights[fitted, have.shape[1]:] = 0.0
         grp = np.full((t, g), np.nan)
-        for i, row in enumerate(r["group_rms_mm"]):
-            row = np.asarray(row)
-            if row.shape == (g,):
-                grp[i] = row
+        gw = min(g, r["group_rms_mm"].shape[1])
+        grp[:, :gw] = r["group_rms_mm"][:, :gw]
         provenance = {"input": self.input_name, "facemorph_version": __version__,
                       "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                       "models": _model_hashes(), "dropped_frames": self.stats.dropped}
-        signal = np.full(t, np.nan)
-        for row, v in self._signal.items():
-            signal[row] = v
+        signal = r["signal_mm"]
         metric = None
         if self.settings.keep_landmarks:
             metric = np.full((t, NUM_VERTICES, 3), np.nan, np.float32)
             for row, m in self._metric_keep.items():
                 metric[row] = m
         return Session(
-            model=model, timestamps=np.asarray(r["timestamps"], np.float64), found=np.asarray(r["found"], bool),
-            weights=weights, pose=np.asarray(r["pose"], np.float64).reshape(t, 4, 4),
-            rms_mm=np.asarray(r["rms_mm"], np.float64), max_mm=np.asarray(r["max_mm"], np.float64),
-            sse_cm2=np.asarray(r["sse_cm2"], np.float64), group_rms_mm=grp,
+            model=model, timestamps=r["timestamps"], found=r["found"],
+            weights=weights, pose=r["pose"], rms_mm=r["rms_mm"], max_mm=r["max_mm"],
+            sse_cm2=r["sse_cm2"], group_rms_mm=grp,
             added_at=np.asarray(self.generator.added_at if self.generator else [], np.int64),
             neutral_frames=np.asarray(self.neutral_frames, np.int64), settings=self.settings.as_dict(),
             provenance=provenance, image_size=self.image_size,
@@ -533,8 +632,9 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
             if isinstance(item, BaseException):
                 raise item
             cap.process(item)
-            if streamer is not None and cap.generator is not None and cap._rows["found"][-1]:
-                streamer.send(cap.generator.model.names, cap._rows["weights"][-1], cap._rows["pose"][-1])
+            if streamer is not None and cap.generator is not None and cap._rows.last("found"):
+                names = cap.generator.model.names
+                streamer.send(names, cap._rows.last("weights")[: len(names)], cap._rows.last("pose"))
             if on_frame is not None:
                 on_frame(cap, item)
             if output is not None and time.monotonic() - last_save > settings.autosave_s:
@@ -563,4 +663,43 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     if output is not None:
         session.save(output)
     capture.last_stats = cap.stats  # type: ignore[attr-defined]
+    return session
+
+
+def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], image_size: tuple[int, int],
+                      output: str | Path | None = None, settings: CaptureSettings | None = None,
+                      stop: threading.Event | None = None, on_frame: Callable[[Capture], None] | None = None,
+                      input_name: str = "landmarks", **overrides: Any) -> Session:
+    """The capture after the landmark stage: geometry, filter, fitting and generation on a stream of
+    ``(timestamp_s, image_landmarks (468, 3))`` (NaN rows where there is no face), from a landmarks
+    file or :func:`facemorph.synthetic.landmark_stream`. Autosaves and refits like :func:`capture`."""
+    settings = settings or CaptureSettings()
+    for key, value in overrides.items():
+        if not hasattr(settings, key):
+            raise ValueError(f"{key}: not a capture setting")
+        setattr(settings, key, value)
+    w, h = (int(image_size[0]), int(image_size[1]))
+    if w < 1 or h < 1:
+        raise ValueError(f"image_size: expected (width, height) >= 1 px, got {image_size}")
+    stop = stop or threading.Event()
+    cap = Capture(settings, input_name)
+    shape_only = np.empty((h, w, 3), np.uint8)  # Capture reads only the image's size
+    last_save = time.monotonic()
+    t_start = time.perf_counter()
+    for i, (t, lm) in enumerate(stream):
+        cap.process(_Item(Frame(shape_only, float(t), i), np.asarray(lm, np.float32), 0.0, 0.0))
+        if on_frame is not None:
+            on_frame(cap)
+        if output is not None and time.monotonic() - last_save > settings.autosave_s:
+            cap.session().save(output)
+            last_save = time.monotonic()
+        if stop.is_set():
+            break
+    cap.stats.wall = time.perf_counter() - t_start
+    cap.finish()
+    session = cap.session()
+    session.provenance["stats"] = {"fps_by_stage": cap.stats.fps_by_stage(), "interrupted": stop.is_set()}
+    cap.close()
+    if output is not None:
+        session.save(output)
     return session

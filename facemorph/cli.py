@@ -102,7 +102,7 @@ def run_landmarks(input_spec: str, output: Path, preview: Path | None, args: arg
 
         geom = FaceGeometry(track.width, track.height, vertical_fov_deg=args.fov).solve_sequence(track.landmarks)
         arrays.update(metric=geom.metric.astype(np.float32), pose=geom.pose, scale=geom.scale)
-    output.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(output)
     save_npz(output, arrays)
     frames, found = len(track.timestamps), int(track.found.sum())
     fps = frames / track.seconds if track.seconds > 0 else 0.0
@@ -223,8 +223,18 @@ def _session_path(path: str) -> Path:
     p = Path(path)
     if p.suffix != ".npz":
         raise UserError(f"{path}: a session is one .npz file; give a name ending in .npz")
-    p.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(p)
     return p
+
+
+def _make_parent(path: Path) -> None:
+    """Create the output's folder, or say in one line why it cannot be (a file in the way, no rights)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UserError(f"cannot write {path}: {path.parent} is a file, not a folder") from None
+    except OSError as exc:
+        raise UserError(f"cannot write {path}: cannot create {path.parent} ({exc.strerror})") from None
 
 
 def run_capture(input_spec: str, output: Path, settings, resume: bool = False, freeze: bool = False) -> dict[str, Any]:
@@ -631,6 +641,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupt_on_sigterm():
+    """SIGTERM ends any verb like Ctrl-C: atomic writes drop their temp file, nothing is half-written
+    (capture installs its own handler, which saves the session first). Returns the previous handler."""
+    import signal
+    import threading
+
+    def interrupt(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, interrupt)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["studio"]:  # the GUI app parses its own arguments (apps/studio)
@@ -646,6 +670,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="facemorph: %(message)s", stream=sys.stderr)
     from .models import ModelsMissingError
 
+    previous = _interrupt_on_sigterm()
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
@@ -653,8 +678,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"facemorph {args.verb}: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
-        print(f"facemorph {args.verb}: interrupted", file=sys.stderr)
+        print(f"facemorph {args.verb}: interrupted; nothing half-written", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

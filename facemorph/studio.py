@@ -266,7 +266,7 @@ class StudioEngine:
                 log.info("studio: %s waits for the neutral", name)
             elif name == "add_shape" and cap.last_metric is not None:
                 gen.add_from_frame(cap.last_metric, args[0] if args else None)
-                gen.added_at.append(len(cap._rows["timestamps"]) - 1)
+                gen.added_at.append(len(cap._rows) - 1)
             elif name == "delete" and 0 <= int(args[0]) < gen.model.n_shapes:
                 gen.remove_shapes([int(args[0])])
             elif name == "rename" and 0 <= int(args[0]) < gen.model.n_shapes:
@@ -276,12 +276,13 @@ class StudioEngine:
         self._cap = cap
         self._apply_commands(cap)
         rows = cap._rows
-        t = rows["timestamps"][-1]
-        if rows["found"][-1] and np.isfinite(rows["rms_mm"][-1]):
-            self._history.append((t, float(rows["rms_mm"][-1])))
+        t = float(rows.last("timestamps"))
+        found = bool(rows.last("found"))
+        if found and np.isfinite(rows.last("rms_mm")):
+            self._history.append((t, float(rows.last("rms_mm"))))
         gen = cap.generator
         model = gen.model if gen is not None else None
-        captured = cap.last_metric if rows["found"][-1] else None
+        captured = cap.last_metric if found else None
         recon = err = None
         weights = np.zeros(0)
         if gen is not None and cap.last_fit is not None and captured is not None:
@@ -289,10 +290,10 @@ class StudioEngine:
             if len(weights) == model.n_shapes:
                 recon = model.evaluate(weights)
                 err = np.linalg.norm(captured - recon, axis=1)
-        added = np.asarray(rows["timestamps"], np.float64)[np.asarray(gen.added_at, np.int64)] if gen and len(
+        added = np.asarray(rows.get("timestamps", np.asarray(gen.added_at, np.int64)), np.float64) if gen and len(
             gen.added_at) else np.zeros(0)
         status = "calibrating the neutral" if gen is None else ""
-        self._publish(len(rows["timestamps"]) - 1, t, item.frame.image, item.landmarks, captured, recon, err,
+        self._publish(len(rows) - 1, t, item.frame.image, item.landmarks, captured, recon, err,
                       weights, list(model.names) if model else [], added, status)
         if not self._wait_if_paused():
             return

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .canonical import load_canonical_face
+from .canonical import NUM_VERTICES, load_canonical_face
 
 FIELD_NAMES = ("jaw_open", "smile_left", "smile_right", "brow_raise", "blink_left", "blink_right", "pucker")
 
@@ -130,3 +130,48 @@ def synthetic_performance(frames: int = 300, fps: float = 30.0, noise_mm: float 
     clean = face.vertices + np.einsum("tk,knc->tnc", w, fields)
     noisy = clean + rng.normal(0.0, noise_mm / 10.0, clean.shape)
     return SyntheticPerformance(noisy, clean, w, fields, list(names), face.vertices.copy(), face.faces.copy(), fps)
+
+
+def landmark_stream(seconds: float, fps: float = 30.0, image_size: tuple[int, int] = (640, 480),
+                    noise_px: float = 0.4, gap_fraction: float = 0.01, seed: int = 0,
+                    chunk_s: float = 60.0, names: tuple[str, ...] = FIELD_NAMES):
+    """An endless-take stand-in for the landmark stage: ``(timestamp_s, image_landmarks (468, 3)
+    float32)`` for ``seconds`` of a performance of the expression fields, with a slowly moving head
+    (+-15 degrees, 50-70 cm from a 60-degree camera), pixel noise, and short no-face gaps (NaN rows)
+    covering ``gap_fraction`` of the frames. Generated ``chunk_s`` at a time: memory stays bounded
+    for any length."""
+    from scipy.spatial.transform import Rotation
+
+    from .geometry import FaceGeometry
+
+    rng = np.random.default_rng(seed)
+    face = load_canonical_face()
+    all_fields = expression_fields()
+    fields = np.stack([all_fields[n] for n in names])
+    geom = FaceGeometry(*image_size)
+    total = round(seconds * fps)
+    per_chunk = max(1, round(chunk_s * fps))
+    nan = np.full((NUM_VERTICES, 3), np.nan, np.float32)
+    for start in range(0, total, per_chunk):
+        n = min(per_chunk, total - start)
+        w = sparse_trajectories(n, len(names), rng, fps, max_active=3, neutral_s=2.0 if start == 0 else 0.0)
+        t = (start + np.arange(n)) / fps
+        angles = np.stack([15 * np.sin(2 * np.pi * t / p) for p in (23.0, 31.0, 47.0)], axis=1)
+        rot = Rotation.from_euler("xyz", angles, degrees=True).as_matrix()
+        dist = 60.0 + 10.0 * np.sin(2 * np.pi * t / 61.0)
+        gaps = rng.random(n) < gap_fraction / 10.0  # a gap starts here, lasting ~10 frames
+        lost = np.zeros(n, bool)
+        for g in np.flatnonzero(gaps):
+            lost[g : g + 10] = True
+        if start == 0:
+            lost[: int(2 * fps)] = False  # the neutral at the start is seen
+        for i in range(n):
+            if lost[i]:
+                yield float(t[i]), nan
+                continue
+            pose = np.eye(4)
+            pose[:3, :3] = rot[i]
+            pose[:3, 3] = [0.0, 0.0, -dist[i]]
+            metric = face.vertices + np.tensordot(w[i], fields, axes=1)
+            px = geom.project(metric, pose) + rng.normal(0.0, noise_px, (NUM_VERTICES, 3))
+            yield float(t[i]), px.astype(np.float32)

@@ -1,0 +1,207 @@
+"""Robustness: long captures, determinism, lost cameras, failed writes, kill -9 and SIGTERM."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facemorph.capture import CaptureSettings, capture, capture_landmarks
+from facemorph.files import save_npz
+from facemorph.meshio import read_mesh
+from facemorph.session import Session
+from facemorph.synthetic import landmark_stream
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_five_minute_capture_has_bounded_memory_model_and_file():
+    """benchmarks/long_capture.py --minutes 5 (9,000 frames) in its own process (a clean RSS)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "long_capture.py"), "--minutes", "5", "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(proc.stdout)
+    assert res["frames"] == 9000 and res["faces_found"] > 8500
+    assert 0 < res["shapes"] <= res["max_shapes"]
+    assert res["rms_mm_median"] < 1.0
+    # From minute 3 to 5 (3,600 frames) memory grows by the session's rows (~1 MB blocks) and the
+    # allocator's steps around the shape refinement (~6 MB, seen once or not at all); a leak of one
+    # landmark frame a frame (11 kB) would add 40 MB.
+    assert res["rss_growth_mb_late"] < 10.0, res["rss_marks"]
+    # the file is O(frames x shapes), no landmark meshes unless asked for
+    assert not res["has_landmarks"]
+    assert res["session_file_bytes_per_frame"] < 4 * res["shapes"] + 300
+
+
+def test_same_input_same_session():
+    def run() -> Session:
+        return capture_landmarks(landmark_stream(12.0, seed=3), (640, 480), input_name="synthetic")
+
+    a, b = run(), run()
+    da, db = a.arrays(), b.arrays()
+    assert set(da) == set(db)
+    for key in da:
+        if key == "provenance":  # the creation time
+            continue
+        x, y = np.asarray(da[key]), np.asarray(db[key])
+        same = np.array_equal(x, y, equal_nan=True) if x.dtype.kind in "fc" else np.array_equal(x, y)
+        assert same, key
+    assert a.model.n_shapes > 0
+
+
+class _VanishingCamera:
+    """cv2.VideoCapture stand-in: delivers ``n`` frames, then nothing (the cable is pulled)."""
+
+    def __init__(self, n: int, image: np.ndarray) -> None:
+        self.n, self.image, self.reads = n, image, 0
+
+    def isOpened(self) -> bool:
+        return True
+
+    def get(self, prop) -> float:
+        return 30.0 if prop == 5 else 0.0  # CAP_PROP_FPS
+
+    def read(self):
+        self.reads += 1
+        if self.reads > self.n:
+            return False, None
+        return True, self.image[..., ::-1].copy()
+
+    def release(self) -> None:
+        pass
+
+
+def test_camera_that_disappears_mid_capture_saves_and_stops(monkeypatch, tmp_path, caplog):
+    import cv2
+
+    from facemorph.sources import sample_image
+
+    fake = _VanishingCamera(40, sample_image("astronaut"))
+    monkeypatch.setattr(cv2, "VideoCapture", lambda *a, **k: fake)
+    out = tmp_path / "cam.npz"
+    t0 = time.monotonic()
+    session = capture("cam:0", out, CaptureSettings())
+    assert time.monotonic() - t0 < 60  # it stops: no spinning on a dead device
+    # a camera is live: frames that arrive while the landmark stage is busy are dropped, and counted
+    dropped = session.provenance["stats"]["dropped"]
+    assert fake.reads == 41 and session.n_frames >= 1 and session.n_frames + dropped == 40
+    assert Session.load(out).n_frames == session.n_frames
+    assert any("camera stopped delivering frames after 40 frames" in r.message for r in caplog.records)
+
+
+def test_missing_camera_is_a_clear_error(monkeypatch):
+    import cv2
+
+    from facemorph.sources import open_source
+
+    class Closed:
+        def isOpened(self):
+            return False
+
+    monkeypatch.setattr(cv2, "VideoCapture", lambda *a, **k: Closed())
+    with pytest.raises(ValueError, match="cam:3: no camera at device 3"):
+        open_source("cam:3")
+
+
+def test_failed_write_leaves_the_old_file(monkeypatch, tmp_path):
+    path = save_npz(tmp_path / "s.npz", {"x": np.arange(3)})
+    before = path.read_bytes()
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    with pytest.raises(OSError, match=r"cannot write .*s\.npz: No space left on device \(the previous file is "):
+        save_npz(path, {"x": np.arange(5)})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["s.npz"]  # no temp file left behind
+
+
+def test_unwritable_output_is_one_line_exit_2(tmp_path, capsys):
+    from facemorph.cli import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    rc = main(["capture", "sample:astronaut", "-o", str(blocker / "s.npz")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot write" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_meshes_with_nan_or_nothing_are_refused(tmp_path):
+    nan = tmp_path / "nan.obj"
+    nan.write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(ValueError, match=r"nan\.obj: 1 vertices have NaN"):
+        read_mesh(nan)
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(b"")
+    with pytest.raises(ValueError, match=r"empty\.ply: empty file"):
+        read_mesh(empty)
+    text = tmp_path / "faces_only.obj"
+    text.write_text("# no vertices\n")
+    with pytest.raises(ValueError, match="no vertices"):
+        read_mesh(text)
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_finishes_the_take(tmp_path):
+    from facemorph.demo import make_demo_clip, write_clip
+
+    clip = make_demo_clip()
+    path = write_clip(tmp_path / "clip.mp4", clip)
+    out = tmp_path / "take.npz"
+    cmd = [sys.executable, "-m", "facemorph.cli", "capture", str(path), "-o", str(out)]
+    proc = subprocess.Popen([*cmd, "--live", "--autosave", "1"], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (out.exists() and Session.load(out).n_frames > 60):
+        time.sleep(0.2)
+    proc.kill()  # SIGKILL: no handler runs, only the autosave survives
+    proc.wait(timeout=30)
+    saved = Session.load(out)
+    assert 0 < saved.n_frames < len(clip.frames)
+    rc = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    final = Session.load(out)
+    assert final.n_frames == len(clip.frames)
+    assert np.array_equal(final.timestamps[: saved.n_frames], saved.timestamps)
+
+
+def test_sigterm_during_transfer_writes_nothing_half(tmp_path):
+    """SIGTERM mid-transfer: exit 130 with one line, and no output or temp file."""
+    import igl
+
+    from facemorph.blendshapes.generation import initial_model
+    from facemorph.canonical import load_canonical_face
+    from facemorph.synthetic import expression_fields
+
+    face = load_canonical_face()
+    model = initial_model(face.vertices, face.faces, "none")
+    for name, field in expression_fields().items():
+        model = model.with_shape(field, name)
+    src = model.save(tmp_path / "m.npz")
+    v, f = igl.upsample(face.vertices, face.faces, 4)  # ~110k vertices: seconds of work
+    mesh = tmp_path / "big.ply"
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(v), np.asarray(f, np.int32)))
+    ms.save_current_mesh(str(mesh))
+    out = tmp_path / "out.npz"
+    proc = subprocess.Popen([sys.executable, "-m", "facemorph.cli", "transfer", str(src), "--target", str(mesh),
+                             "--auto", "-o", str(out)], stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:  # finished before the signal: then the output must be whole
+        assert out.exists()
+        return
+    assert proc.returncode == 130, err
+    assert "interrupted; nothing half-written" in err and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob(".out.npz.*"))
