@@ -205,3 +205,29 @@ def test_sigterm_during_transfer_writes_nothing_half(tmp_path):
     assert proc.returncode == 130, err
     assert "interrupted; nothing half-written" in err and "Traceback" not in err
     assert not out.exists() and not list(tmp_path.glob(".out.npz.*"))
+
+
+def test_text_named_mp4_and_truncated_video(tmp_path):
+    from facemorph.demo import make_demo_clip, write_clip
+    from facemorph.sources import open_source
+
+    fake = tmp_path / "notes.mp4"
+    fake.write_text("hello, not a video")
+    with pytest.raises(ValueError, match=r"notes\.mp4: cannot open video"):
+        open_source(fake)
+    clip = write_clip(tmp_path / "clip.mp4", make_demo_clip())
+    data = clip.read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: len(data) // 2])  # mp4v keeps its index at the end: a truncated file
+    try:
+        frames = list(open_source(cut))
+    except ValueError as exc:  # refused clearly, naming the file
+        assert "cut.mp4" in str(exc)
+    else:  # or decoded as far as it goes
+        assert all(f.image.ndim == 3 for f in frames)
+
+
+def test_old_session_format_is_refused_clearly(tmp_path):
+    np.savez(tmp_path / "old.npz", session_format=0)
+    with pytest.raises(ValueError, match=r"old\.npz: session format 0 is unknown"):
+        Session.load(tmp_path / "old.npz")
