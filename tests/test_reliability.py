@@ -231,3 +231,65 @@ def test_old_session_format_is_refused_clearly(tmp_path):
     np.savez(tmp_path / "old.npz", session_format=0)
     with pytest.raises(ValueError, match=r"old\.npz: session format 0 is unknown"):
         Session.load(tmp_path / "old.npz")
+
+
+def _face_box(image):
+    from facemorph.landmarks import FaceTracker
+
+    d = FaceTracker().detect(image)[0]
+    (x0, y0), (x1, y1) = (d.center - d.size).astype(int).clip(0), (d.center + d.size).astype(int)
+    return x0, y0, x1, y1
+
+
+def test_hard_frames_are_gaps_or_fits_never_crashes(astronaut, grace_hopper):
+    """A face under 40 px, a face filling the frame, a hand over the mouth, two faces crossing."""
+    import cv2
+
+    from facemorph.landmarks import FaceTracker, track_landmarks
+    from facemorph.sources import Frame
+
+    x0, y0, x1, y1 = _face_box(astronaut)
+    face_a = astronaut[y0:y1, x0:x1]
+    gx0, gy0, gx1, gy1 = _face_box(grace_hopper)
+    face_b = grace_hopper[gy0:gy1, gx0:gx1]
+    frames = []
+    tiny = np.full((480, 640, 3), 90, np.uint8)
+    tiny[200:232, 300:332] = cv2.resize(face_a, (32, 32), interpolation=cv2.INTER_AREA)
+    frames.append(tiny)
+    frames.append(cv2.resize(face_a, (640, 480)))  # the face fills the frame
+    hand = astronaut.copy()
+    mouth_y = y0 + int(0.68 * (y1 - y0))
+    hand[mouth_y - 25 : mouth_y + 40, x0 + 20 : x1 - 20] = (205, 160, 135)  # a skin-coloured block
+    frames.append(hand)
+    for step in range(8):  # two faces sliding past each other
+        canvas = np.full((300, 600, 3), 60, np.uint8)
+        a, b = 20 + 50 * step, 380 - 50 * step
+        canvas[50:250, a : a + 200] = cv2.resize(face_a, (200, 200))
+        canvas[50:250, b : b + 200] = cv2.resize(face_b, (200, 200))
+        frames.append(canvas)
+    track = track_landmarks([Frame(f, i / 30, i) for i, f in enumerate(frames)], FaceTracker(), decode_thread=False)
+    assert track.landmarks.shape[1:] == (468, 3)
+    for found, lm in zip(track.found, track.landmarks, strict=True):
+        assert np.isfinite(lm).all() if found else np.isnan(lm).all()
+    assert track.found[1]  # a frame-filling face is found
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: the landmark network reports a confident face (presence "
+                   "1.0) with a made-up mouth under a still hand, 1.3 cm from the real one; landmark speed cannot tell "
+                   "it from a fast real expression (MEAD clip: up to 0.84 cm a frame), so the model grows")
+def test_an_occluded_mouth_does_not_grow_the_model(tmp_path, astronaut):
+    """Two seconds of a still face, then four seconds with a hand over the mouth: no new shape."""
+    import cv2
+
+    x0, y0, x1, y1 = _face_box(astronaut)
+    hand = astronaut.copy()
+    mouth_y = y0 + int(0.68 * (y1 - y0))
+    hand[mouth_y - 20 : mouth_y + 35, x0 + 25 : x1 - 25] = (205, 160, 135)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(180):
+        img = astronaut if i < 60 else hand
+        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    session = capture(folder, None, CaptureSettings(refit=False))
+    assert session.n_frames == 180
+    assert [int(a) for a in session.added_at if a >= 60] == [], session.added_at
