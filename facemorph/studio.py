@@ -131,6 +131,8 @@ class Snapshot:
     retarget: NDArray[np.float64] | None = None
     retarget_faces: NDArray[np.int64] | None = None
     status: str = ""
+    group_weights: NDArray[np.float64] | None = None  # (g, 468) the model's vertex groups
+    group_names: list[str] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
 
@@ -203,7 +205,8 @@ class StudioEngine:
     def command(self, name: str, *args: Any) -> None:
         """Queue one of: ``set_neutral``, ``add_shape`` (group index or None), ``auto`` (bool),
         ``threshold`` (mm), ``filter`` (One-Euro minimum cut-off, Hz), ``delete`` (shape index), ``rename``
-        (index, name)."""
+        (index, name), ``merge`` (i, j: shape i absorbs shape j), ``paint`` (group, vertex indices,
+        weight in [0, 1])."""
         self._commands.put((name, args))
 
     def set_retarget(self, model) -> None:
@@ -269,6 +272,13 @@ class StudioEngine:
                 gen.added_at.append(len(cap._rows) - 1)
             elif name == "delete" and 0 <= int(args[0]) < gen.model.n_shapes:
                 gen.remove_shapes([int(args[0])])
+            elif name == "merge":
+                try:
+                    gen.merge_shapes(int(args[0]), int(args[1]))
+                except ValueError as exc:
+                    log.warning("studio: %s", exc)
+            elif name == "paint":
+                gen.paint_groups(int(args[0]), args[1], float(args[2]))
             elif name == "rename" and 0 <= int(args[0]) < gen.model.n_shapes:
                 gen.model.names[int(args[0])] = str(args[1])
 
@@ -339,10 +349,13 @@ class StudioEngine:
         fps = (len(self._times) - 1) / (self._times[-1] - self._times[0]) if len(self._times) > 1 and \
             self._times[-1] > self._times[0] else 0.0
         hist = np.asarray(self._history, np.float64).reshape(-1, 2)
+        model = self.current_model()
         snap = Snapshot(frame, t, img, None if captured is None else np.array(captured),
                         recon, err, np.array(weights, np.float64), names, face.faces, hist[:, 0], hist[:, 1],
                         np.asarray(added, np.float64), self.settings.threshold_mm, fps,
-                        retarget, None if self._retarget is None else self._retarget.faces, status)
+                        retarget, None if self._retarget is None else self._retarget.faces, status,
+                        None if model is None else model.group_weights.copy(),
+                        [] if model is None else list(model.group_names))
         with self._lock:
             self._latest = snap
         if self.on_snapshot is not None:

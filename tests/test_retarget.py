@@ -295,3 +295,35 @@ def test_cli_transfer_match_retarget(tmp_path, source, dense, capsys):
                  str(tmp_path / "bad.toml"), "-o", str(tmp_path / "x.npz")]) == 2
     err = capsys.readouterr().err
     assert "line 1: unknown source shape 'nope'" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
+def test_more_validators(tmp_path, source, dense):
+    from facemorph.blendshapes import AutoGenerator
+    from facemorph.capture import capture_landmarks
+
+    gen = AutoGenerator(source)
+    with pytest.raises(ValueError, match="indices"):
+        gen.remove_shapes([99])
+    with pytest.raises(ValueError, match="i, j"):
+        gen.merge_shapes(0, 0)
+    with pytest.raises(ValueError, match="group"):
+        gen.paint_groups(5, [1], 1.0)
+    with pytest.raises(ValueError, match="value"):
+        gen.paint_groups(0, [1], 2.0)
+    with pytest.raises(ValueError, match="image_size"):
+        capture_landmarks([], (0, 480))
+    with pytest.raises(ValueError, match="no such file or folder"):
+        load_rig(tmp_path / "nope.npz")
+    (tmp_path / "rig.txt").write_text("x")
+    with pytest.raises(ValueError, match="expected a model or session"):
+        load_rig(tmp_path / "rig.txt")
+    (tmp_path / "rigdir").mkdir()
+    with pytest.raises(ValueError, match="neutral"):
+        load_rig(tmp_path / "rigdir")
+    with pytest.raises(ValueError, match="unsupported mesh format"):
+        read_mesh(tmp_path / "rig.txt")
+    with pytest.raises(ValueError, match="ridge, sparsity"):
+        match_by_geometry(source.neutral, source.deltas, source.names, dense[0], np.zeros((1, len(dense[0]), 3)),
+                          ["t"], np.arange(468), ridge=-1)
+    with pytest.raises(ValueError, match="at least 3"):
+        DeformationTransfer(*dense, np.array([0, 1]), source.neutral[:2])

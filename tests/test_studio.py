@@ -114,6 +114,19 @@ def test_engine_capture_commands(tmp_path):
         eng.command("delete", 0)
         eng.step()
         _wait(lambda: eng.current_model().n_shapes == 2)
+        eng.command("add_shape", 0)
+        eng.command("add_shape", 0)
+        eng.step()
+        _wait(lambda: eng.current_model().n_shapes == 4)
+        eng.command("merge", 2, 3)  # two shapes of group 0 become one
+        eng.command("merge", 0, 1)  # different groups: refused, logged
+        eng.step()
+        _wait(lambda: eng.current_model().n_shapes == 3)
+        assert "+" in eng.current_model().names[2]
+        eng.command("paint", 0, np.arange(10), 1.0)
+        eng.step()
+        _wait(lambda: np.allclose(eng.current_model().group_weights[0, :10], 1.0))
+        assert np.allclose(eng.current_model().group_weights.sum(axis=0), 1.0)
         eng.command("set_neutral")
         eng.step()
         _wait(lambda: eng.current_model().n_shapes == 0)

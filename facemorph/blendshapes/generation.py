@@ -21,7 +21,7 @@ Both refit the frame after adding, so the reported weights and error include the
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -186,6 +186,43 @@ class AutoGenerator:
         self.solver = BoundedSolver(self.model, self.solver.mass, l2=self.settings.l2, lt=self.settings.lt)
         self.solver.prev = prev
         self.usage = self.usage[keep]
+
+    def merge_shapes(self, i: int, j: int) -> None:
+        """Shape ``i`` becomes ``D_i + D_j`` (same vertex group), and shape ``j`` is removed."""
+        k = self.model.n_shapes
+        if not (0 <= i < k and 0 <= j < k) or i == j:
+            raise ValueError(f"i, j: expected two different shape indices in [0, {k}), got {i}, {j}")
+        if self.model.shape_group[i] != self.model.shape_group[j]:
+            raise ValueError(f"merge: shapes {self.model.names[i]!r} and {self.model.names[j]!r} are in different "
+                             "vertex groups")
+        deltas = self.model.deltas.copy()
+        deltas[i] += deltas[j]
+        names = list(self.model.names)
+        names[i] = f"{names[i]}+{names[j]}"
+        self._install(replace(self.model, deltas=deltas, names=names))
+        self.remove_shapes([j])
+
+    def paint_groups(self, group: int, vertices, value: float) -> None:
+        """Set vertex-group ``group``'s weight to ``value`` at ``vertices`` (the studio's brush); the
+        other groups there are rescaled so the weights still sum to one. The model's effective shapes
+        change, so the solver is rebuilt."""
+        w = self.model.group_weights.copy()
+        g = len(w)
+        if not 0 <= group < g:
+            raise ValueError(f"group: expected a group index in [0, {g}), got {group}")
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"value: expected a weight in [0, 1], got {value}")
+        idx = np.unique(np.asarray(vertices, np.int64))
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.model.n_vertices):
+            raise ValueError(f"vertices: expected indices in [0, {self.model.n_vertices})")
+        if g == 1 or not len(idx):
+            return
+        others = [h for h in range(g) if h != group]
+        rest = w[others][:, idx].sum(axis=0)
+        share = np.where(rest > 0, w[others][:, idx] / np.maximum(rest, 1e-300), 1.0 / len(others))
+        w[group, idx] = value
+        w[np.ix_(others, idx)] = share * (1.0 - value)
+        self._install(replace(self.model, group_weights=w))
 
     def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None) -> int:
         """Manual add: the frame's full delta for one group (or every group); returns shapes added."""

@@ -190,7 +190,24 @@ class StudioWindow:
             row.add_child(b)
         r.add_child(row)
 
-        r.add_child(self._caption("Blendshapes (name, weight; solo, delete)"))
+        row = gui.Horiz(0.25 * em)
+        self.paint = gui.Checkbox("Paint group")
+        self.paint.set_on_checked(lambda on: None)
+        row.add_child(self.paint)
+        self.paint_group = gui.Combobox()
+        self.paint_group.add_item("(no model yet)")
+        row.add_child(self.paint_group)
+        r.add_child(row)
+        grid = gui.VGrid(2, 0.25 * em)
+        grid.add_child(gui.Label("Brush radius (px)"))
+        self.brush = gui.Slider(gui.Slider.INT)
+        self.brush.set_limits(4, 60)
+        self.brush.int_value = 18
+        grid.add_child(self.brush)
+        r.add_child(grid)
+        r.add_child(self._caption("Drag on the captured mesh to paint; shift-drag erases."))
+
+        r.add_child(self._caption("Blendshapes (name, weight; solo, merge pair, delete)"))
         self.rows = []
         for i in range(MAX_ROWS):
             h = gui.Horiz(0.2 * em)
@@ -202,15 +219,20 @@ class StudioWindow:
             solo.vertical_padding_em = 0.0
             solo.toggleable = True
             solo.set_on_clicked(lambda i=i: self._on_solo(i))
+            merge = gui.Button("M")
+            merge.horizontal_padding_em = 0.3
+            merge.vertical_padding_em = 0.0
+            merge.toggleable = True
+            merge.set_on_clicked(lambda i=i: self._on_merge(i))
             delete = gui.Button("x")
             delete.horizontal_padding_em = 0.3
             delete.vertical_padding_em = 0.0
             delete.set_on_clicked(lambda i=i: self._command("delete", i))
-            for wdg in (name, bar, solo, delete):
+            for wdg in (name, bar, solo, merge, delete):
                 h.add_child(wdg)
             h.visible = False
             r.add_child(h)
-            self.rows.append((h, name, bar, solo))
+            self.rows.append((h, name, bar, solo, merge))
 
     def _layout(self, ctx) -> None:
         gui = self.gui
@@ -292,7 +314,12 @@ class StudioWindow:
 
         if snap.captured is not None and snap.error_cm is not None:
             shift = np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0])
-            self._mesh("captured", snap.captured - shift, snap.faces, error_colours(snap.error_cm))
+            colours = error_colours(snap.error_cm)
+            g = self.paint_group.selected_index
+            if self.paint.checked and snap.group_weights is not None and 0 <= g < len(snap.group_weights):
+                w = snap.group_weights[g][:, None]  # the soft weight as colour: grey 0 -> orange 1
+                colours = (1 - w) * np.array([0.72, 0.72, 0.75]) + w * np.array([1.0, 0.45, 0.05])
+            self._mesh("captured", snap.captured - shift, snap.faces, colours)
         model = snap.model
         if model is not None and self._solo is not None and eng.current_model() is not None:
             m = eng.current_model()
@@ -343,19 +370,22 @@ class StudioWindow:
     def _update_rows(self, snap) -> None:
         names = snap.names
         if names != self._names_shown:
-            for i, (h, name, _, _) in enumerate(self.rows):
+            for i, (h, name, *_) in enumerate(self.rows):
                 h.visible = i < len(names)
                 if i < len(names) and name.text_value != names[i]:
                     name.text_value = names[i]
-            if len(names) != len(self._names_shown):
+            if len(names) != len(self._names_shown) or self.paint_group.number_of_items != len(snap.group_names):
                 self.add_group.clear_items()
                 self.add_group.add_item("whole face")
-                model = self.engine.current_model() if self.engine else None
-                for g in (model.group_names if model is not None else []):
+                for g in snap.group_names:
                     self.add_group.add_item(g)
+                if snap.group_names and self.paint_group.number_of_items != len(snap.group_names):
+                    self.paint_group.clear_items()
+                    for g in snap.group_names:
+                        self.paint_group.add_item(g)
                 self.window.set_needs_layout()
             self._names_shown = list(names)
-        for i, (_, _, bar, _) in enumerate(self.rows[: len(names)]):
+        for i, (_, _, bar, *_) in enumerate(self.rows[: len(names)]):
             if i < len(snap.weights):
                 bar.value = float(np.clip(snap.weights[i], 0.0, 1.0))
 
@@ -380,29 +410,54 @@ class StudioWindow:
         i = self.add_group.selected_index
         self._command("add_shape", None if i <= 0 else i - 1)
 
+    def _on_merge(self, i: int) -> None:
+        """Two clicks on "M": the first shape absorbs the second."""
+        first = getattr(self, "_merge_first", None)
+        if first is None:
+            self._merge_first = i
+            return
+        self._merge_first = None
+        for _, _, _, _, merge in self.rows:
+            merge.is_on = False
+        if first != i:
+            self._command("merge", first, i)
+
     def _on_solo(self, i: int) -> None:
         self._solo = None if self._solo == i else i
-        for j, (_, _, _, solo) in enumerate(self.rows):
+        for j, (_, _, _, solo, _) in enumerate(self.rows):
             solo.is_on = self._solo == j
 
-    def _on_mouse(self, event):
-        gui = self.gui
-        if event.type != gui.MouseEvent.Type.MOVE:
-            return gui.Widget.EventCallbackResult.IGNORED
-        snap = getattr(self, "_last_snap", None)
-        if snap is None or snap.captured is None or snap.error_cm is None:
-            return gui.Widget.EventCallbackResult.IGNORED
+    def _screen_distance(self, snap, event) -> np.ndarray:
+        """Pixel distance from the mouse to each captured vertex as drawn in the 3D view."""
         cam = self.scene.scene.camera
         frame = self.scene.frame
-        pts = np.c_[snap.captured - [SIDE_BY_SIDE_CM / 2, 0, 0], np.ones(len(snap.captured))]
+        pts = np.c_[snap.captured - np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0]), np.ones(len(snap.captured))]
         clip = pts @ (np.asarray(cam.get_projection_matrix()) @ np.asarray(cam.get_view_matrix())).T
         ndc = clip[:, :2] / clip[:, 3:4]
         px = np.c_[(ndc[:, 0] + 1) / 2 * frame.width, (1 - ndc[:, 1]) / 2 * frame.height]
-        d = np.linalg.norm(px - [event.x - frame.x, event.y - frame.y], axis=1)
+        return np.linalg.norm(px - np.array([event.x - frame.x, event.y - frame.y]), axis=1)
+
+    def _on_mouse(self, event):
+        gui = self.gui
+        ignored = gui.Widget.EventCallbackResult.IGNORED
+        snap = getattr(self, "_last_snap", None)
+        if snap is None or snap.captured is None or snap.error_cm is None:
+            return ignored
+        kinds = gui.MouseEvent.Type
+        if self.paint.checked and event.type in (kinds.BUTTON_DOWN, kinds.DRAG):
+            d = self._screen_distance(snap, event)
+            hit = np.flatnonzero(d < self.brush.int_value)
+            if len(hit) and self.paint_group.selected_index >= 0:
+                erase = event.is_modifier_down(gui.KeyModifier.SHIFT)
+                self._command("paint", self.paint_group.selected_index, hit, 0.0 if erase else 1.0)
+            return gui.Widget.EventCallbackResult.CONSUMED  # the brush, not the camera
+        if event.type != kinds.MOVE:
+            return ignored
+        d = self._screen_distance(snap, event)
         i = int(np.argmin(d))
         if d[i] < 12:
             self.readout.text = f"vertex {i}: error {snap.error_cm[i] * 10:.2f} mm"
-        return gui.Widget.EventCallbackResult.IGNORED
+        return ignored
 
     def _file_dialog(self, kind, title: str, filters: list[tuple[str, str]], done) -> None:
         gui = self.gui
