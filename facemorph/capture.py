@@ -34,6 +34,7 @@ from .blendshapes.neutral import estimate_neutral
 from .canonical import NUM_VERTICES, load_canonical_face
 from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, OneEuroFilter
 from .geometry import DEFAULT_VERTICAL_FOV_DEG, FaceGeometry
+from .occlusion import COVERED_TEXTURE_RATIO, mouth_texture
 from .session import Session
 from .sources import Frame, FrameSource, open_source
 from .validation import check_vertices
@@ -72,6 +73,8 @@ class CaptureSettings:
     stream: str | None = None
     #: automatic generation (off: the model grows only by hand, e.g. the studio's "add shape")
     generate: bool = True
+    #: frames whose mouth looks covered in the image (facemorph.occlusion) do not grow the model
+    occlusion_check: bool = True
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
@@ -339,6 +342,11 @@ class Capture:
         #: the newest fitted frame: metric landmarks (468, 3) cm and its FitResult (for live views)
         self.last_metric: NDArray[np.float64] | None = None
         self.last_fit = None
+        self.has_images = True  # False when fed landmarks only (capture_landmarks): no image checks
+        self._texture_ref = float("nan")  # the neutral's mouth texture (facemorph.occlusion)
+        self._texture_pending: list[float] = []
+        self._texture = float("nan")
+        self.covered_frames = 0
         if resume is not None:
             self._resume(resume)
         elif settings.neutral not in ("auto",) and not settings.neutral.lstrip("-").isdigit():
@@ -405,6 +413,8 @@ class Capture:
             self._record(t, False)
             return
         st.faces += 1
+        if self.settings.occlusion_check and self.has_images:
+            self._texture = mouth_texture(fr.image, item.landmarks)
         geom = self.geometry.solve_sequence(item.landmarks[None])
         metric = self.filter.filter(geom.metric[0], t)
         t1 = time.perf_counter()
@@ -412,16 +422,24 @@ class Capture:
         if self.generator is None:
             row = self._record(t, True)
             self._pending.append((row, item.landmarks, t))
+            self._texture_pending.append(self._texture)
             if self._calibration_ready():
                 self._calibrate()
         else:
             self._fit(metric, geom.pose[0], t)
         st.seconds["fit"] += time.perf_counter() - t1
 
-    def _fit(self, metric: NDArray[np.float64], pose: NDArray[np.float64], t: float, row: int | None = None) -> None:
+    def _covered(self, texture: float) -> bool:
+        """The mouth looks covered (facemorph.occlusion); False when unknown (NaN)."""
+        return bool(texture < COVERED_TEXTURE_RATIO * self._texture_ref)
+
+    def _fit(self, metric: NDArray[np.float64], pose: NDArray[np.float64], t: float, row: int | None = None,
+             texture: float | None = None) -> None:
         gen = self.generator
         index = len(self._rows) if row is None else row
-        res = gen.step(metric, index)
+        covered = self._covered(self._texture if texture is None else texture)
+        self.covered_frames += int(covered)
+        res = gen.step(metric, index, grow=not covered)
         self.last_metric, self.last_fit = metric, res
         if row is None:
             row = self._record(t, True, res, pose)
@@ -443,6 +461,8 @@ class Capture:
                               self.settings.groups)
         self._neutral_fixed = model.neutral
         self._pending.clear()
+        self._texture_pending.clear()
+        self._texture_ref = self._texture
         self._start_generator(model)
         self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
         if self._store is not None:  # old frames were fitted against another neutral: no refit for them
@@ -480,20 +500,30 @@ class Capture:
             neutral, used_local = estimate_neutral(canon.metric)
             used = np.array([self._pending[i][0] for i in used_local], np.int64)
         self.neutral_frames = used
+        rows = [p[0] for p in self._pending]
+        tex = np.array([self._texture_pending[rows.index(u)] for u in used if u in rows] or self._texture_pending,
+                       np.float64)
+        self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
+        pending_texture = list(self._texture_pending)
+        self._texture_pending.clear()
         log.info("neutral set from %d frame(s)", max(len(used), 1))
         model = initial_model(np.asarray(neutral, np.float64), load_canonical_face().faces, self.settings.groups)
         self._start_generator(model)
         # refine the geometry against the user's own neutral, and fit the buffered frames
         geom = self.geometry.solve_sequence(lm)
         self.filter.reset()
-        for (row, _, t), metric, pose in zip(self._pending, geom.metric, geom.pose, strict=True):
-            self._fit(self.filter.filter(metric, t), pose, t, row)
+        n = len(self._pending)
+        textures = pending_texture if len(pending_texture) == n else [float("nan")] * n
+        for (row, _, t), metric, pose, tex_i in zip(self._pending, geom.metric, geom.pose, textures, strict=True):
+            self._fit(self.filter.filter(metric, t), pose, t, row, tex_i)
         self._pending.clear()
 
     # --- the end ----------------------------------------------------------------------------------
 
     def finish(self) -> None:
         """Calibrate with what there is (a short take), refine the shapes, refit every frame."""
+        if self.covered_frames:
+            log.info("%d frames with the mouth covered did not grow the model", self.covered_frames)
         if self.generator is None and self._pending:
             self._calibrate()
         if self.generator is None:
@@ -657,7 +687,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     session = cap.session()
     session.provenance["stats"] = {"fps": round(cap.stats.frames / cap.stats.wall, 1) if cap.stats.wall else None,
                                    "fps_by_stage": cap.stats.fps_by_stage(), "dropped": cap.stats.dropped,
-                                   "interrupted": stop.is_set(),
+                                   "interrupted": stop.is_set(), "covered_frames": cap.covered_frames,
                                    "streamed": streamer.sent if streamer is not None else 0}
     cap.close()
     if output is not None:
@@ -683,6 +713,7 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
         raise ValueError(f"image_size: expected (width, height) >= 1 px, got {image_size}")
     stop = stop or threading.Event()
     cap = Capture(settings, input_name)
+    cap.has_images = False
     shape_only = np.empty((h, w, 3), np.uint8)  # Capture reads only the image's size
     last_save = time.monotonic()
     t_start = time.perf_counter()

@@ -274,9 +274,6 @@ def test_hard_frames_are_gaps_or_fits_never_crashes(astronaut, grace_hopper):
     assert track.found[1]  # a frame-filling face is found
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: the landmark network reports a confident face (presence "
-                   "1.0) with a made-up mouth under a still hand, 1.3 cm from the real one; landmark speed cannot tell "
-                   "it from a fast real expression (MEAD clip: up to 0.84 cm a frame), so the model grows")
 def test_an_occluded_mouth_does_not_grow_the_model(tmp_path, astronaut):
     """Two seconds of a still face, then four seconds with a hand over the mouth: no new shape."""
     import cv2
@@ -293,3 +290,15 @@ def test_an_occluded_mouth_does_not_grow_the_model(tmp_path, astronaut):
     session = capture(folder, None, CaptureSettings(refit=False))
     assert session.n_frames == 180
     assert [int(a) for a in session.added_at if a >= 60] == [], session.added_at
+    assert session.provenance["stats"]["covered_frames"] == 120
+    # without the image check, the made-up mouth grows the model: the check is what prevents it
+    unchecked = capture(folder, None, CaptureSettings(refit=False, occlusion_check=False))
+    assert any(a >= 60 for a in unchecked.added_at)
+
+
+def test_expressions_are_not_taken_for_a_covered_mouth(tmp_path):
+    from facemorph.demo import make_demo_clip, write_clip
+
+    clip = write_clip(tmp_path / "clip.mp4", make_demo_clip())
+    session = capture(clip, None, CaptureSettings(refit=False))
+    assert session.provenance["stats"]["covered_frames"] == 0

@@ -299,11 +299,12 @@ class AutoGenerator:
             self.solver.prev = prev
         self.refinements += 1
 
-    def step(self, frame: NDArray[np.float64], index: int = -1) -> FitResult:
-        """Fit one frame (n, 3) cm; grow the model if the policy says so; return the final fit."""
+    def step(self, frame: NDArray[np.float64], index: int = -1, grow: bool = True) -> FitResult:
+        """Fit one frame (n, 3) cm; grow the model if the policy says so (and ``grow``: False for a
+        frame known to be unreliable, e.g. a covered mouth); return the final fit."""
         res = self.solver.fit(frame)
         s = self.settings
-        if self.generate and res.rms_mm <= s.max_plausible_mm:
+        if self.generate and grow and res.rms_mm <= s.max_plausible_mm:
             self._remember(frame)
             added = self._grow(frame, res)
             if added:
