@@ -365,6 +365,8 @@ class Capture:
     def _resume(self, s: Session) -> None:
         self._neutral_fixed = s.model.neutral
         self._rows.load(s)
+        ref = s.provenance.get("mouth_texture_ref")
+        self._texture_ref = float(ref) if isinstance(ref, int | float) else float("nan")
         self.image_size = s.image_size
         self.neutral_frames = s.neutral_frames
         self.offset_t = float(s.timestamps[-1]) + 1e-3 if s.n_frames else 0.0
@@ -560,7 +562,9 @@ class Capture:
         grp[:, :gw] = r["group_rms_mm"][:, :gw]
         provenance = {"input": self.input_name, "facemorph_version": __version__,
                       "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                      "models": _model_hashes(), "dropped_frames": self.stats.dropped}
+                      "models": _model_hashes(), "dropped_frames": self.stats.dropped,
+                      # the neutral's mouth texture, so a resumed take keeps the covered-mouth check
+                      "mouth_texture_ref": self._texture_ref if np.isfinite(self._texture_ref) else None}
         signal = r["signal_mm"]
         metric = None
         if self.settings.keep_landmarks:

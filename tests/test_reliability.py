@@ -302,3 +302,22 @@ def test_expressions_are_not_taken_for_a_covered_mouth(tmp_path):
     clip = write_clip(tmp_path / "clip.mp4", make_demo_clip())
     session = capture(clip, None, CaptureSettings(refit=False))
     assert session.provenance["stats"]["covered_frames"] == 0
+
+
+def test_a_resumed_take_keeps_the_covered_mouth_check(tmp_path, astronaut):
+    import cv2
+
+    x0, y0, x1, y1 = _face_box(astronaut)
+    hand = astronaut.copy()
+    mouth_y = y0 + int(0.68 * (y1 - y0))
+    hand[mouth_y - 20 : mouth_y + 35, x0 + 25 : x1 - 25] = (205, 160, 135)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(150):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(astronaut if i < 60 else hand, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "take.npz"
+    first = capture(folder, out, CaptureSettings(refit=False, max_frames=90))
+    assert first.n_frames == 90 and first.provenance["mouth_texture_ref"] > 0
+    second = capture(folder, out, CaptureSettings(refit=False), resume=True)
+    assert second.n_frames == 150 and second.provenance["stats"]["covered_frames"] == 60
+    assert [int(a) for a in second.added_at if a >= 60] == []
