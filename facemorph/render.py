@@ -301,33 +301,57 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
 VIEWS = ("error", "model", "shapes", "retarget")
 
 
+def _nice_step(span: float, ticks: int = 5) -> float:
+    raw = span / max(ticks, 1)
+    mag = 10.0 ** np.floor(np.log10(raw)) if raw > 0 else 1.0
+    return float(min((m * mag for m in (1.0, 2.0, 2.5, 5.0, 10.0)), key=lambda v: abs(v - raw)))
+
+
 def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating], added_s: NDArray[np.floating],
                      threshold_mm: float, size: tuple[int, int] = (320, 200)) -> NDArray[np.uint8]:
     """The error over time (the paper's Figure 10) as an RGB image (h, w, 3) uint8 of ``size`` (w, h):
-    the RMS error (mm), the threshold line and a marker where each shape was added. Uses matplotlib's
-    Agg canvas directly (no pyplot state), so any thread may call it."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    the RMS error (mm, blue), the threshold (dashed red) and a marker where each shape was added
+    (orange). Drawn with OpenCV in about a millisecond (a matplotlib figure took ~250 ms, which capped
+    the studio's display rate); any thread may call it."""
+    import cv2
 
     w, h = size
-    dpi = 100
-    fig = Figure(figsize=(w / dpi, h / dpi), dpi=dpi)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.13, 0.17, 0.83, 0.76))
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, bottom = 34, 6, 6, 20
+    pw, ph = w - left - right, h - top - bottom
     t = np.asarray(times_s, np.float64)
     y = np.asarray(rms_mm, np.float64)
-    if len(t):
-        ax.plot(t, y, lw=0.9, color="#1f4e99")
-        ax.set_xlim(t[0], max(t[-1], t[0] + 1.0))
-    ax.axhline(threshold_mm, color="#c0392b", ls="--", lw=0.9)
+    t0, t1 = (t[0], max(t[-1], t[0] + 1.0)) if len(t) else (0.0, 1.0)
+    finite = y[np.isfinite(y)]
+    ymax = max(2.0 * threshold_mm, float(finite.max()) * 1.1 if len(finite) else 0.0, 1e-3)
+
+    def px(tt, yy):
+        return (left + (np.asarray(tt) - t0) / (t1 - t0) * pw, top + ph - np.asarray(yy) / ymax * ph)
+
+    font, grey, ink = cv2.FONT_HERSHEY_SIMPLEX, (225, 225, 225), (60, 60, 60)
+    step = _nice_step(ymax)
+    for v in np.arange(0.0, ymax + 1e-9, step):
+        yy = int(np.rint(px(t0, v)[1]))
+        cv2.line(img, (left, yy), (left + pw, yy), grey, 1)
+        cv2.putText(img, f"{v:g}", (2, yy + 4), font, 0.32, ink, 1, cv2.LINE_AA)
+    tstep = _nice_step(t1 - t0)
+    for v in np.arange(np.ceil(t0 / tstep) * tstep, t1 + 1e-9, tstep):
+        xx = int(np.rint(px(v, 0)[0]))
+        cv2.line(img, (xx, top), (xx, top + ph), grey, 1)
+        cv2.putText(img, f"{v:g}", (xx - 6, h - 7), font, 0.32, ink, 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (150, 150, 150), 1)
+    ty = int(np.rint(px(t0, threshold_mm)[1]))
+    for xx in range(left, left + pw, 8):  # dashed
+        cv2.line(img, (xx, ty), (min(xx + 4, left + pw), ty), (192, 57, 43), 1)
+    if len(t) > 1:
+        ok = np.isfinite(y)
+        xs, ys = px(t[ok], np.minimum(y[ok], ymax))
+        pts = np.round(np.c_[xs, ys] * 16).astype(np.int32)
+        cv2.polylines(img, [pts], False, (31, 78, 153), 1, cv2.LINE_AA, shift=4)
     added = np.asarray(added_s, np.float64)
     if len(added) and len(t):
-        ya = np.interp(added, t, y) if len(t) > 1 else np.full(len(added), y[0])
-        ax.plot(added, ya, "v", color="#e67e22", ms=4)
-    top = max(2.0 * threshold_mm, float(np.nanmax(y)) * 1.1 if len(y) and np.isfinite(y).any() else 0.0)
-    ax.set_ylim(0, top)
-    ax.tick_params(labelsize=7)
-    ax.set_xlabel("time (s)", fontsize=7, labelpad=1)
-    ax.grid(alpha=0.3)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        ya = np.interp(added, t, np.nan_to_num(y)) if len(t) > 1 else np.full(len(added), np.nan_to_num(y[0]))
+        for xx, yy in zip(*px(added, np.minimum(ya, ymax)), strict=True):
+            tri = np.array([[xx - 4, yy - 7], [xx + 4, yy - 7], [xx, yy]], np.int32)
+            cv2.fillPoly(img, [tri], (230, 126, 34), cv2.LINE_AA)
+    return img

@@ -165,3 +165,17 @@ def test_studio_window_screenshot(tmp_path):
     bar = img[40:340, 1280 - RIGHT_W - BAR_W - 4 : 1280 - RIGHT_W]
     assert ((bar[..., 0] > 150) & (bar[..., 2] < 80)).any() and ((bar[..., 2] > 100) & (bar[..., 0] < 60)).any()
     assert env_cfg.exists()  # settings persisted on exit
+
+
+def test_error_plot_draws_the_curve_threshold_and_markers():
+    from facemorph.render import error_plot_image
+
+    t = np.arange(300) / 30.0
+    img = error_plot_image(t, 0.5 + 0.2 * np.sin(t), np.array([3.0]), 1.0, (320, 200)).astype(int)
+    assert img.shape == (200, 320, 3)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    assert ((r > 150) & (g < 90) & (b < 80)).any()  # the dashed threshold
+    assert ((b > 120) & (r < 80)).any()  # the error curve
+    assert ((r > 200) & (g > 100) & (g < 150) & (b < 60)).any()  # a shape-added marker
+    empty = error_plot_image(np.zeros(0), np.zeros(0), np.zeros(0), 1.0)
+    assert empty.shape == (200, 320, 3)

@@ -76,7 +76,7 @@ class StudioWindow:
         self.left = gui.Vert(0.25 * em, gui.Margins(0.25 * em, 0.25 * em, 0.25 * em, 0.25 * em))
         self.left.add_child(self._caption("Video and landmarks"))
         self.left.add_child(self.video)
-        self.left.add_child(self._caption("Fit error over time (RMS, mm)"))
+        self.left.add_child(self._caption("Fit error: RMS (mm) over time (s)"))
         self.left.add_child(self.plot)
         w.add_child(self.left)
 
