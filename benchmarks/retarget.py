@@ -93,9 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                          "per_shape_relative": dict(zip(rig.names, r.round(4).tolist(), strict=True))}
     best_base = min(r_nn.mean(), r_rbf.mean())
     results["ratio_to_best_baseline"] = float(r_bi.mean() / best_base)
+    results["ratio_to_nearest"] = float(r_bi.mean() / r_nn.mean())
     cols = ["method", "mean err mm", "mean rel", "median rel", "s (53 shapes)"]
     print(table([dict(zip(cols, r, strict=True)) for r in rows], cols))
-    print(f"ratio to the better baseline: {r_bi.mean() / best_base:.2f}  (target <= 0.6); "
+    print(f"ratio to nearest correspondence {r_bi.mean() / r_nn.mean():.2f}, to the better baseline "
+          f"{r_bi.mean() / best_base:.2f} (target <= 0.6); "
           f"mean relative {100 * r_bi.mean():.1f}% (target <= 20%); time {t_bi:.2f} s (target <= 5 s)")
     worst = np.argsort(r_bi)[::-1][:5]
     print("worst shapes:", ", ".join(f"{rig.names[i]} {100 * r_bi[i]:.0f}%" for i in worst))
