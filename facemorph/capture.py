@@ -330,7 +330,8 @@ class Capture:
         self.geometry: FaceGeometry | None = None
         self.generator: AutoGenerator | None = None
         self.neutral_frames = np.zeros(0, np.int64)
-        self._pending: list[tuple[int, NDArray[np.float32], float]] = []  # (row, image landmarks, t) before neutral
+        # (row, image landmarks, t, mouth texture) of the frames before the neutral
+        self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
         self._rows = _Rows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
@@ -344,7 +345,6 @@ class Capture:
         self.last_fit = None
         self.has_images = True  # False when fed landmarks only (capture_landmarks): no image checks
         self._texture_ref = float("nan")  # the neutral's mouth texture (facemorph.occlusion)
-        self._texture_pending: list[float] = []
         self._texture = float("nan")
         self.covered_frames = 0
         if resume is not None:
@@ -423,8 +423,7 @@ class Capture:
         st.seconds["geometry"] += t1 - t0
         if self.generator is None:
             row = self._record(t, True)
-            self._pending.append((row, item.landmarks, t))
-            self._texture_pending.append(self._texture)
+            self._pending.append((row, item.landmarks, t, self._texture))
             if self._calibration_ready():
                 self._calibrate()
         else:
@@ -463,7 +462,6 @@ class Capture:
                               self.settings.groups)
         self._neutral_fixed = model.neutral
         self._pending.clear()
-        self._texture_pending.clear()
         self._texture_ref = self._texture
         self._start_generator(model)
         self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
@@ -502,21 +500,17 @@ class Capture:
             neutral, used_local = estimate_neutral(canon.metric)
             used = np.array([self._pending[i][0] for i in used_local], np.int64)
         self.neutral_frames = used
-        rows = [p[0] for p in self._pending]
-        tex = np.array([self._texture_pending[rows.index(u)] for u in used if u in rows] or self._texture_pending,
-                       np.float64)
+        texture = np.array([p[3] for p in self._pending], np.float64)
+        of_neutral = np.isin([p[0] for p in self._pending], used)
+        tex = texture[of_neutral] if of_neutral.any() else texture
         self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
-        pending_texture = list(self._texture_pending)
-        self._texture_pending.clear()
         log.info("neutral set from %d frame(s)", max(len(used), 1))
         model = initial_model(np.asarray(neutral, np.float64), load_canonical_face().faces, self.settings.groups)
         self._start_generator(model)
         # refine the geometry against the user's own neutral, and fit the buffered frames
         geom = self.geometry.solve_sequence(lm)
         self.filter.reset()
-        n = len(self._pending)
-        textures = pending_texture if len(pending_texture) == n else [float("nan")] * n
-        for (row, _, t), metric, pose, tex_i in zip(self._pending, geom.metric, geom.pose, textures, strict=True):
+        for (row, _, t, tex_i), metric, pose in zip(self._pending, geom.metric, geom.pose, strict=True):
             self._fit(self.filter.filter(metric, t), pose, t, row, tex_i)
         self._pending.clear()
 
@@ -631,11 +625,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     on_frame
         Called after each processed frame (progress bars, the studio app).
     """
-    settings = settings or CaptureSettings()
-    for key, value in overrides.items():
-        if not hasattr(settings, key):
-            raise ValueError(f"{key}: not a capture setting")
-        setattr(settings, key, value)
+    settings = _with_overrides(settings, overrides)
     stop = stop or threading.Event()
     halt = threading.Event()  # ours: tells the producer to end, without touching the caller's ``stop``
     previous = Session.load(output) if resume and output is not None and Path(output).exists() else None
@@ -687,16 +677,30 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
         cap.stats.wall = time.perf_counter() - t_start
     if streamer is not None:
         streamer.close()
+    session = _end_take(cap, output, stop, streamed=streamer.sent if streamer is not None else 0)
+    capture.last_stats = cap.stats  # type: ignore[attr-defined]
+    return session
+
+
+def _with_overrides(settings: CaptureSettings | None, overrides: dict[str, Any]) -> CaptureSettings:
+    settings = settings or CaptureSettings()
+    for key, value in overrides.items():
+        if not hasattr(settings, key):
+            raise ValueError(f"{key}: not a capture setting")
+        setattr(settings, key, value)
+    return settings
+
+
+def _end_take(cap: Capture, output: str | Path | None, stop: threading.Event, **stats: Any) -> Session:
+    """Refine and refit, build the session with its run statistics, close, and save it."""
     cap.finish()
     session = cap.session()
     session.provenance["stats"] = {"fps": round(cap.stats.frames / cap.stats.wall, 1) if cap.stats.wall else None,
                                    "fps_by_stage": cap.stats.fps_by_stage(), "dropped": cap.stats.dropped,
-                                   "interrupted": stop.is_set(), "covered_frames": cap.covered_frames,
-                                   "streamed": streamer.sent if streamer is not None else 0}
+                                   "interrupted": stop.is_set(), "covered_frames": cap.covered_frames, **stats}
     cap.close()
     if output is not None:
         session.save(output)
-    capture.last_stats = cap.stats  # type: ignore[attr-defined]
     return session
 
 
@@ -707,11 +711,7 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
     """The capture after the landmark stage: geometry, filter, fitting and generation on a stream of
     ``(timestamp_s, image_landmarks (468, 3))`` (NaN rows where there is no face), from a landmarks
     file or :func:`facemorph.synthetic.landmark_stream`. Autosaves and refits like :func:`capture`."""
-    settings = settings or CaptureSettings()
-    for key, value in overrides.items():
-        if not hasattr(settings, key):
-            raise ValueError(f"{key}: not a capture setting")
-        setattr(settings, key, value)
+    settings = _with_overrides(settings, overrides)
     w, h = (int(image_size[0]), int(image_size[1]))
     if w < 1 or h < 1:
         raise ValueError(f"image_size: expected (width, height) >= 1 px, got {image_size}")
@@ -731,10 +731,4 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
         if stop.is_set():
             break
     cap.stats.wall = time.perf_counter() - t_start
-    cap.finish()
-    session = cap.session()
-    session.provenance["stats"] = {"fps_by_stage": cap.stats.fps_by_stage(), "interrupted": stop.is_set()}
-    cap.close()
-    if output is not None:
-        session.save(output)
-    return session
+    return _end_take(cap, output, stop)

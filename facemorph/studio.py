@@ -133,7 +133,6 @@ class Snapshot:
     status: str = ""
     group_weights: NDArray[np.float64] | None = None  # (g, 468) the model's vertex groups
     group_names: list[str] = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
 
 
 class StudioEngine:
@@ -167,6 +166,7 @@ class StudioEngine:
         self.error: BaseException | None = None
         self._cap = None
         self._retarget = None
+        self._edges = None  # the landmark mesh's edges, for drawing it over the video
         self.done = threading.Event()
         self.playback = self.source.endswith(".npz")
 
@@ -327,6 +327,8 @@ class StudioEngine:
         from .preview import draw_landmarks, mesh_edges
 
         face = load_canonical_face()
+        if self._edges is None:
+            self._edges = mesh_edges(face.faces)
         img = None
         if image is not None:
             h, w = image.shape[:2]
@@ -335,7 +337,7 @@ class StudioEngine:
                 if scale < 1 else image.copy()
             img = small
             if landmarks is not None and np.isfinite(landmarks[0, 0]):
-                img = draw_landmarks(small, np.asarray(landmarks, np.float64) * scale, mesh_edges(face.faces))
+                img = draw_landmarks(small, np.asarray(landmarks, np.float64) * scale, self._edges)
         retarget = None
         if self._retarget is not None and len(weights):
             w = np.zeros(self._retarget.n_shapes)

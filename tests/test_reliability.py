@@ -241,6 +241,24 @@ def _face_box(image):
     return x0, y0, x1, y1
 
 
+def _covered_mouth(image):
+    """``image`` with a plain skin-coloured block (a still hand) over the mouth."""
+    x0, y0, x1, y1 = _face_box(image)
+    hand = image.copy()
+    mouth_y = y0 + int(0.68 * (y1 - y0))
+    hand[mouth_y - 20 : mouth_y + 35, x0 + 25 : x1 - 25] = (205, 160, 135)
+    return hand
+
+
+def _frames_folder(folder, images):
+    import cv2
+
+    folder.mkdir()
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return folder
+
+
 def test_hard_frames_are_gaps_or_fits_never_crashes(astronaut, grace_hopper):
     """A face under 40 px, a face filling the frame, a hand over the mouth, two faces crossing."""
     import cv2
@@ -276,17 +294,8 @@ def test_hard_frames_are_gaps_or_fits_never_crashes(astronaut, grace_hopper):
 
 def test_an_occluded_mouth_does_not_grow_the_model(tmp_path, astronaut):
     """Two seconds of a still face, then four seconds with a hand over the mouth: no new shape."""
-    import cv2
-
-    x0, y0, x1, y1 = _face_box(astronaut)
-    hand = astronaut.copy()
-    mouth_y = y0 + int(0.68 * (y1 - y0))
-    hand[mouth_y - 20 : mouth_y + 35, x0 + 25 : x1 - 25] = (205, 160, 135)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i in range(180):
-        img = astronaut if i < 60 else hand
-        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    hand = _covered_mouth(astronaut)
+    folder = _frames_folder(tmp_path / "frames", [astronaut if i < 60 else hand for i in range(180)])
     session = capture(folder, None, CaptureSettings(refit=False))
     assert session.n_frames == 180
     assert [int(a) for a in session.added_at if a >= 60] == [], session.added_at
@@ -305,16 +314,8 @@ def test_expressions_are_not_taken_for_a_covered_mouth(tmp_path):
 
 
 def test_a_resumed_take_keeps_the_covered_mouth_check(tmp_path, astronaut):
-    import cv2
-
-    x0, y0, x1, y1 = _face_box(astronaut)
-    hand = astronaut.copy()
-    mouth_y = y0 + int(0.68 * (y1 - y0))
-    hand[mouth_y - 20 : mouth_y + 35, x0 + 25 : x1 - 25] = (205, 160, 135)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i in range(150):
-        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(astronaut if i < 60 else hand, cv2.COLOR_RGB2BGR))
+    hand = _covered_mouth(astronaut)
+    folder = _frames_folder(tmp_path / "frames", [astronaut if i < 60 else hand for i in range(150)])
     out = tmp_path / "take.npz"
     first = capture(folder, out, CaptureSettings(refit=False, max_frames=90))
     assert first.n_frames == 90 and first.provenance["mouth_texture_ref"] > 0

@@ -18,7 +18,7 @@ the line: TOML syntax, unknown keys, unknown shape names, and weights that are n
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +51,6 @@ class ConversionMap:
     matrix: NDArray[np.float64]
     fit_error: NDArray[np.float64] | None = None
     comment: str = ""
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.source_names = [str(n) for n in self.source_names]
@@ -78,23 +77,30 @@ class ConversionMap:
                              f"shapes, got {a.shape}")
         return np.clip(a @ self.matrix.T, 0.0, 1.0).astype(np.float32)  # NaN propagates through clip
 
-    def aligned_to(self, source_names: list[str]) -> ConversionMap:
-        """The same map with its columns in the order of ``source_names`` (missing ones zero).
+    def aligned_to(self, source_names: list[str], target_names: list[str] | None = None) -> ConversionMap:
+        """The same map with its columns in the order of ``source_names`` and its rows in the order of
+        ``target_names`` (default: its own); shapes it does not mention get zero.
 
-        Raises ValueError when the map names a source shape not in ``source_names``.
+        Raises ValueError when the map gives weight to a shape not in those lists.
         """
-        unknown = [n for j, n in enumerate(self.source_names) if n not in source_names and self.matrix[:, j].any()]
-        if unknown:
-            raise ValueError(f"map: source shapes {unknown[:5]} are not in the model's shapes {source_names[:8]}...")
-        a = np.zeros((len(self.target_names), len(source_names)))
-        where = {n: j for j, n in enumerate(self.source_names)}
-        for j, n in enumerate(source_names):
-            if n in where:
-                a[:, j] = self.matrix[:, where[n]]
+        target_names = list(self.target_names if target_names is None else target_names)
+        for names, mine, weight, what in ((source_names, self.source_names, self.matrix.any(axis=0), "source"),
+                                          (target_names, self.target_names, self.matrix.any(axis=1), "target")):
+            unknown = [n for n, used in zip(mine, weight, strict=True) if used and n not in names]
+            if unknown:
+                raise ValueError(f"map: {what} shapes {unknown[:5]} are not among the {what} shapes {names[:8]}...")
+        cols = {n: j for j, n in enumerate(self.source_names)}
+        rows = {n: i for i, n in enumerate(self.target_names)}
+        a = np.zeros((len(target_names), len(source_names)))
+        new_c = [j for j, n in enumerate(source_names) if n in cols]
+        new_r = [i for i, n in enumerate(target_names) if n in rows]
+        old_c = [cols[source_names[j]] for j in new_c]
+        old_r = [rows[target_names[i]] for i in new_r]
+        a[np.ix_(new_r, new_c)] = self.matrix[np.ix_(old_r, old_c)]
         err = None
         if self.fit_error is not None:
-            err = np.array([self.fit_error[where[n]] if n in where else np.nan for n in source_names])
-        return ConversionMap(list(source_names), self.target_names, a, err, self.comment, dict(self.extra))
+            err = np.array([self.fit_error[cols[n]] if n in cols else np.nan for n in source_names])
+        return ConversionMap(list(source_names), target_names, a, err, self.comment)
 
 
 def load_map(path: str | Path, source_names: list[str], target_names: list[str]) -> ConversionMap:

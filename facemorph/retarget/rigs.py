@@ -172,22 +172,12 @@ def retarget_session(session: Session, cmap: ConversionMap, target: BlendshapeMo
 
     Timing, pose, found flags and the capture's fit errors are kept (they describe the capture); the
     per-group errors are NaN (they were measured on the source's groups). ``cmap`` is aligned by name
-    to the session's source shapes and to the target's shapes.
+    to the session's source shapes and to the target's shapes (:meth:`ConversionMap.aligned_to`).
     """
-    cmap = cmap.aligned_to(session.model.names)
-    if cmap.target_names != list(target.names):
-        index = {n: i for i, n in enumerate(cmap.target_names)}
-        missing = [n for n in target.names if n not in index]
-        extra = [n for i, n in enumerate(cmap.target_names) if n not in target.names and cmap.matrix[i].any()]
-        if extra:
-            raise ValueError(f"map: target shapes {extra[:5]} are not in the target rig")
-        rows = np.zeros((len(target.names), len(cmap.source_names)))
-        for i, n in enumerate(target.names):
-            if n in index:
-                rows[i] = cmap.matrix[index[n]]
-        if missing:
-            log.info("retarget: %d target shapes are not in the map and stay at 0", len(missing))
-        cmap = ConversionMap(cmap.source_names, list(target.names), rows, cmap.fit_error, cmap.comment)
+    missing = [n for n in target.names if n not in cmap.target_names]
+    if missing:
+        log.info("retarget: %d target shapes are not in the map and stay at 0", len(missing))
+    cmap = cmap.aligned_to(session.model.names, list(target.names))
     weights = cmap.apply(session.weights)
     weights[~session.found] = np.nan
     prov = {**session.provenance, "retarget": provenance or {}}
