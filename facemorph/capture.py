@@ -1,11 +1,21 @@
 """The main job: video of a face -> a personalised blendshape model and its animation.
 
-Per frame: landmarks (onnxruntime) -> metric geometry and head pose -> One-Euro filtering ->
-neutral calibration -> bounded fit, growing the model by the chosen policy. Decoding and landmark
-inference run on a worker thread beside geometry and fitting on the caller's thread, so both cores
-work. With ``live=True`` frames arrive at the source's real rate and a slow stage never blocks the
-source: a frame that arrives while the landmark stage is busy replaces the waiting one, and the
-drops are counted.
+The capture wires the stages, each a module of its own that declares what it takes and gives:
+
+- :mod:`~facemorph.landmark_stage` (worker threads): frames -> 478 image landmarks, the presence
+  and tongue-out scores, MediaPipe's 52 ARKit scores;
+- :mod:`~facemorph.geometry`: image landmarks -> head pose, metric mesh (468) and iris (10) in cm;
+- :mod:`~facemorph.filters`: One-Euro filtering of the metric mesh and iris together;
+- neutral calibration (:mod:`~facemorph.blendshapes.neutral`) and the eyeball centres
+  (:mod:`~facemorph.gaze`), from the first seconds;
+- :mod:`~facemorph.gaze`: iris -> per-eye yaw and pitch;
+- :mod:`~facemorph.blendshapes.generation`: the bounded fit, growing the model by its policy;
+- :mod:`~facemorph.take`: the per-frame record, and the spill file for the final refit.
+
+Decoding and the networks run on worker threads beside geometry and fitting on the caller's thread,
+so both cores work. With ``live=True`` frames arrive at the source's real rate and a slow stage never
+blocks the source: a frame that arrives while the landmark stage is busy replaces the waiting one,
+and the drops are counted.
 
 ``capture("clip.mp4", threshold_mm=1.0)`` is the one-call Python API; ``facemorph capture`` is a thin
 layer over it.
@@ -16,10 +26,9 @@ from __future__ import annotations
 import datetime
 import logging
 import queue
-import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,11 +42,16 @@ from .blendshapes.model import BlendshapeModel
 from .blendshapes.neutral import estimate_neutral
 from .canonical import NUM_VERTICES, load_canonical_face
 from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, OneEuroFilter
-from .geometry import DEFAULT_VERTICAL_FOV_DEG, FaceGeometry
+from .gaze import EyeModel, calibrate_eyes, gaze_angles
+from .geometry import DEFAULT_VERTICAL_FOV_DEG, NUM_WITH_IRIS, FaceGeometry
+from .landmark_stage import LandmarkPacket, LandmarkStage
 from .occlusion import COVERED_TEXTURE_RATIO, mouth_texture
 from .session import Session
 from .sources import Frame, FrameSource, open_source
+from .take import FrameStore, TakeRows
 from .validation import check_vertices
+
+NUM_LANDMARKS = NUM_WITH_IRIS
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +89,11 @@ class CaptureSettings:
     generate: bool = True
     #: frames whose mouth looks covered in the image (facemorph.occlusion) do not grow the model
     occlusion_check: bool = True
+    #: the networks' backend: "auto" (OpenVINO when installed, else onnxruntime), "onnxruntime",
+    #: "openvino" (facemorph.landmarks.networks)
+    backend: str | None = None
+    #: MediaPipe's 52 ARKit scores per frame (the blendshape network, ~0.7 ms a frame)
+    arkit: bool = True
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
@@ -84,12 +103,13 @@ class CaptureSettings:
         return asdict(self)
 
 
-STAGES = ("decode", "landmarks", "geometry", "fit")
+STAGES = ("decode", "landmarks", "arkit", "geometry", "fit")
 
 
 @dataclass
 class CaptureStats:
-    """Timing per stage (seconds), counts, and the rates derived from them."""
+    """Timing per stage (seconds), counts, and the rates derived from them. ``decode`` is the time the
+    landmark stage waited for a decoded frame (decoding runs on its own thread)."""
 
     frames: int = 0
     faces: int = 0
@@ -101,220 +121,9 @@ class CaptureStats:
         return {k: round(self.frames / v, 1) if v > 0 else None for k, v in self.seconds.items()}
 
 
-@dataclass
-class _Item:
-    frame: Frame
-    landmarks: NDArray[np.float32]
-    decode_s: float
-    landmarks_s: float
-
-
-class _Rows:
-    """The per-frame results, in fixed-size blocks of numpy columns: about
-    ``8 + 1 + 4 k + 128 + 32 + 8 g`` bytes a frame (an hour at 30 fps with 60 shapes: ~45 MB), where
-    lists of small arrays cost five times that. Blocks are never copied or freed while capturing, so
-    memory grows by exactly the rows written (a doubling array's freed copies stay in the allocator's
-    heap). Widths grow with the model: a block made before a shape existed has no column for it
-    (read back as NaN). ``fitted`` marks rows with a fit (the others have no face, or wait for the
-    neutral)."""
-
-    SCALARS = ("timestamps", "rms_mm", "max_mm", "sse_cm2", "signal_mm")
-    BLOCK = 4096
-
-    def __init__(self) -> None:
-        self.n = 0
-        self._blocks: list[dict[str, NDArray]] = []
-
-    def __len__(self) -> int:
-        return self.n
-
-    def _new_block(self, k: int, g: int) -> dict[str, NDArray]:
-        b = self.BLOCK
-        block = {key: np.full(b, np.nan) for key in self.SCALARS}
-        block["found"] = np.zeros(b, bool)
-        block["fitted"] = np.zeros(b, bool)
-        block["pose"] = np.full((b, 4, 4), np.nan)
-        block["weights"] = np.full((b, k), np.nan, np.float32)
-        block["group_rms_mm"] = np.full((b, g), np.nan)
-        return block
-
-    def _slot(self, row: int) -> tuple[dict[str, NDArray], int]:
-        return self._blocks[row // self.BLOCK], row % self.BLOCK
-
-    def _widen(self, block: dict[str, NDArray], key: str, width: int) -> NDArray:
-        col = block[key]
-        if col.shape[1] < width:
-            wide = np.full((len(col), width), np.nan, col.dtype)
-            wide[:, : col.shape[1]] = col
-            block[key] = col = wide
-        return col
-
-    def append(self, t: float, found: bool) -> int:
-        if self.n == len(self._blocks) * self.BLOCK:
-            last = self._blocks[-1] if self._blocks else None
-            k = last["weights"].shape[1] if last else 0
-            g = last["group_rms_mm"].shape[1] if last else 1
-            self._blocks.append(self._new_block(k, g))
-        block, i = self._slot(self.n)
-        block["timestamps"][i] = t
-        block["found"][i] = found
-        self.n += 1
-        return self.n - 1
-
-    def set_fit(self, row: int, res, pose: NDArray[np.float64]) -> None:
-        block, i = self._slot(row)
-        w, g = np.asarray(res.weights), np.asarray(res.group_rms_mm)
-        col = self._widen(block, "weights", len(w))
-        col[i] = np.nan
-        col[i, : len(w)] = w
-        col = self._widen(block, "group_rms_mm", len(g))
-        col[i] = np.nan
-        col[i, : len(g)] = g
-        block["pose"][i] = pose
-        block["rms_mm"][i], block["max_mm"][i], block["sse_cm2"][i] = res.rms_mm, res.max_mm, res.sse_cm2
-        block["fitted"][i] = True
-
-    def set(self, key: str, row: int, value) -> None:
-        block, i = self._slot(row)
-        block[key][i] = value
-
-    def get(self, key: str, row):
-        """One row's value, or several rows' (an index array)."""
-        rows = np.asarray(row)
-        if rows.ndim == 0:
-            block, i = self._slot(int(rows))
-            return block[key][i]
-        return self[key][rows]
-
-    def last(self, key: str):
-        return self.get(key, self.n - 1)
-
-    def __getitem__(self, key: str) -> NDArray:
-        """The whole column for the filled rows (a new array; NaN where a block lacks a column)."""
-        if not self._blocks:
-            proto = self._new_block(0, 1)[key]
-            return proto[:0].copy()
-        parts = [b[key] for b in self._blocks]
-        if parts[0].ndim == 2 and key in ("weights", "group_rms_mm"):
-            width = max(p.shape[1] for p in parts)
-            parts = [p if p.shape[1] == width else np.pad(p, ((0, 0), (0, width - p.shape[1])),
-                                                          constant_values=np.nan) for p in parts]
-        return np.concatenate(parts)[: self.n]
-
-    def load(self, s: Session) -> None:
-        """Start from a saved session's rows (resume)."""
-        k = s.model.n_shapes
-        fitted = s.found & np.isfinite(s.weights).all(axis=1) if k else s.found.copy()
-        for row in range(s.n_frames):
-            self.append(float(s.timestamps[row]), bool(s.found[row]))
-        for start in range(0, s.n_frames, self.BLOCK):
-            block = self._blocks[start // self.BLOCK]
-            sl = slice(start, min(start + self.BLOCK, s.n_frames))
-            n = sl.stop - sl.start
-            self._widen(block, "weights", k)[:n, :k] = s.weights[sl]
-            g = s.group_rms_mm.shape[1]
-            self._widen(block, "group_rms_mm", g)[:n, :g] = s.group_rms_mm[sl]
-            block["pose"][:n] = s.pose[sl]
-            block["fitted"][:n] = fitted[sl]
-            for key in ("rms_mm", "max_mm", "sse_cm2"):
-                block[key][:n] = getattr(s, key)[sl]
-            if s.signal_mm is not None:
-                block["signal_mm"][:n] = s.signal_mm[sl]
-
-
-class _FrameStore:
-    """Metric landmarks of every frame, spilled to a temporary file: bounded memory on long takes."""
-
-    def __init__(self, folder: Path | None = None) -> None:
-        self._file = tempfile.TemporaryFile(dir=folder, prefix="facemorph-frames-")
-        self.count = 0
-
-    def append(self, metric: NDArray[np.float64]) -> None:
-        self._file.write(np.asarray(metric, np.float32).tobytes())
-        self.count += 1
-
-    def blocks(self, size: int = 1024) -> Iterator[NDArray[np.float32]]:
-        """The stored frames in order, ``size`` at a time: an hour's take (~600 MB) never sits in memory."""
-        self._file.flush()
-        self._file.seek(0)
-        frame_bytes = NUM_VERTICES * 3 * 4
-        try:
-            for start in range(0, self.count, size):
-                n = min(size, self.count - start)
-                data = np.frombuffer(self._file.read(n * frame_bytes), np.float32)
-                yield data.reshape(n, NUM_VERTICES, 3)
-        finally:
-            self._file.seek(0, 2)
-
-    def close(self) -> None:
-        self._file.close()
-
-
-def _producer(source: FrameSource, make_tracker, out: queue.Queue, stop: threading.Event, stats: CaptureStats,
-              live: bool, skip: int) -> None:
-    """Decode and run the landmark stage; in live mode keep only the newest waiting frame."""
-    try:
-        tracker = make_tracker()
-        it = iter(source)
-        pending: list[Frame] = []
-        lock = threading.Lock()
-        done = threading.Event()
-
-        def reader() -> None:
-            # live: read at the source's real rate into a one-frame slot
-            t0 = time.monotonic()
-            first_ts = None
-            try:
-                for fr in it:
-                    if stop.is_set():
-                        break
-                    if not source.live:
-                        first_ts = fr.timestamp if first_ts is None else first_ts
-                        delay = (fr.timestamp - first_ts) - (time.monotonic() - t0)
-                        if delay > 0:
-                            time.sleep(delay)
-                    with lock:
-                        if pending:
-                            stats.dropped += 1
-                            pending[:] = [fr]
-                        else:
-                            pending.append(fr)
-            finally:
-                done.set()
-
-        if live:
-            threading.Thread(target=reader, name="facemorph-source", daemon=True).start()
-        while not stop.is_set():
-            t0 = time.perf_counter()
-            if live:
-                while True:
-                    with lock:
-                        fr = pending.pop() if pending else None
-                    if fr is not None or done.is_set():
-                        break
-                    time.sleep(0.001)
-                if fr is None:
-                    with lock:
-                        fr = pending.pop() if pending else None
-                    if fr is None:
-                        break
-            else:
-                fr = next(it, None)
-                if fr is None:
-                    break
-            t1 = time.perf_counter()
-            if fr.index < skip:
-                continue
-            result = tracker(fr.image, fr.timestamp)
-            t2 = time.perf_counter()
-            out.put(_Item(fr, result.landmarks, t1 - t0, t2 - t1))
-        out.put(None)
-    except BaseException as exc:  # handed to the consumer, which re-raises it
-        out.put(exc)
-
-
 class Capture:
-    """One capture: holds the tracker, geometry, filter and generator, and the growing session arrays.
+    """One capture: wires the stages (landmarks, geometry, filter, gaze, fit and growth) and records
+    the take.
 
     Use :func:`capture` for the one-call form.
     """
@@ -322,27 +131,31 @@ class Capture:
     def __init__(self, settings: CaptureSettings, input_name: str = "", resume: Session | None = None) -> None:
         self.settings = settings
         self.input_name = input_name
-        # made on the landmark thread itself (see make_tracker): onnxruntime's denormal flushing then
-        # stays on that thread, never on the caller's
-        self.tracker = None
+        self.stage: LandmarkStage | None = None
         self.filter = OneEuroFilter(settings.min_cutoff, settings.beta, enabled=settings.filter)
+        # the iris has a filter of its own: a landmarks file without iris points leaves it NaN
+        self.iris_filter = OneEuroFilter(settings.min_cutoff, settings.beta, enabled=settings.filter)
         self.stats = CaptureStats()
         self.geometry: FaceGeometry | None = None
         self.generator: AutoGenerator | None = None
+        self.eyes: EyeModel | None = None
         self.neutral_frames = np.zeros(0, np.int64)
         # (row, image landmarks, t, mouth texture) of the frames before the neutral
         self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
-        self._rows = _Rows()
+        self._rows = TakeRows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
         self._metric_rows: list[int] = []
-        self._store: _FrameStore | None = None
+        self._store: FrameStore | None = None
         self._neutral_fixed: NDArray[np.float64] | None = None
         self.image_size = (0, 0)
         self.offset_t = 0.0
-        #: the newest fitted frame: metric landmarks (468, 3) cm and its FitResult (for live views)
+        #: the newest fitted frame: metric landmarks (468, 3) cm, its FitResult, its iris points
+        #: (10, 3) cm and its gaze (2, 2) rad (for live views)
         self.last_metric: NDArray[np.float64] | None = None
         self.last_fit = None
+        self.last_iris: NDArray[np.float64] | None = None
+        self.last_pose: NDArray[np.float64] | None = None
         self.has_images = True  # False when fed landmarks only (capture_landmarks): no image checks
         self._texture_ref = float("nan")  # the neutral's mouth texture (facemorph.occlusion)
         self._texture = float("nan")
@@ -354,13 +167,22 @@ class Capture:
 
     # --- set-up -----------------------------------------------------------------------------------
 
-    def make_tracker(self):
-        """The landmark engine, for the landmark thread (denormals flushed there: ~9% faster)."""
+    def make_stage(self) -> LandmarkStage:
+        """The landmark stage; its networks are made on its own thread (denormals flushed there)."""
         from .landmarks import FaceTracker
+        from .landmarks.arkit import ArkitScorer
 
-        self.tracker = FaceTracker(orientation=self.settings.orientation, threads=self.settings.threads,
-                                   flush_denormals=True)
-        return self.tracker
+        st = self.settings
+
+        def tracker():
+            return FaceTracker(orientation=st.orientation, threads=st.threads, flush_denormals=True,
+                               backend=st.backend)
+
+        def scorer():
+            return ArkitScorer(threads=1, flush_denormals=True, backend=st.backend)
+
+        self.stage = LandmarkStage(tracker, scorer if st.arkit else None)
+        return self.stage
 
     def _resume(self, s: Session) -> None:
         self._neutral_fixed = s.model.neutral
@@ -372,6 +194,8 @@ class Capture:
         self.offset_t = float(s.timestamps[-1]) + 1e-3 if s.n_frames else 0.0
         self._start_generator(s.model)
         self.generator.added_at = [int(i) for i in s.added_at]
+        if s.eye_centres is not None and np.isfinite(s.eye_centres).all():
+            self.eyes = EyeModel(np.asarray(s.eye_centres, np.float64))
         if s.landmarks is not None:
             self._landmarks = list(s.landmarks)
 
@@ -393,13 +217,14 @@ class Capture:
     def _geometry_for(self, width: int, height: int, reference=None) -> FaceGeometry:
         return FaceGeometry(width, height, self.settings.fov_deg, reference=reference)
 
-    def process(self, item: _Item) -> None:
-        """Geometry, filter, calibration and fit for one frame from the landmark stage."""
+    def process(self, item: LandmarkPacket) -> None:
+        """Geometry, filter, calibration, gaze and fit for one frame from the landmark stage."""
         fr = item.frame
         st = self.stats
         st.frames += 1
         st.seconds["decode"] += item.decode_s
         st.seconds["landmarks"] += item.landmarks_s
+        st.seconds["arkit"] += item.arkit_s
         t = fr.timestamp + self.offset_t
         h, w = fr.image.shape[:2]
         if self.image_size == (0, 0) or self.geometry is None:
@@ -407,11 +232,12 @@ class Capture:
             ref = self.generator.model.neutral if self.generator else None
             self.geometry = self._geometry_for(w, h, ref)
         if self.settings.keep_landmarks:
-            self._landmarks.append(item.landmarks)
+            self._landmarks.append(_as_478(item.landmarks))
         found = bool(np.isfinite(item.landmarks[0, 0]))
         t0 = time.perf_counter()
         if not found:
             self.filter.reset()
+            self.iris_filter.reset()
             self._record(t, False)
             return
         st.faces += 1
@@ -419,51 +245,67 @@ class Capture:
             self._texture = mouth_texture(fr.image, item.landmarks)
         geom = self.geometry.solve_sequence(item.landmarks[None])
         metric = self.filter.filter(geom.metric[0], t)
+        iris = self.iris_filter.filter(geom.iris[0], t)
         t1 = time.perf_counter()
         st.seconds["geometry"] += t1 - t0
         if self.generator is None:
             row = self._record(t, True)
             self._pending.append((row, item.landmarks, t, self._texture))
-            if self._calibration_ready():
-                self._calibrate()
         else:
-            self._fit(metric, geom.pose[0], t)
+            row = self._fit(metric, iris, geom.pose[0], t)
+        self._rows.set("tongue_out", row, item.tongue_out)
+        if item.arkit is not None:
+            self._rows.set("arkit", row, item.arkit)
+        if self.generator is None and self._calibration_ready():
+            self._calibrate()
         st.seconds["fit"] += time.perf_counter() - t1
 
     def _covered(self, texture: float) -> bool:
         """The mouth looks covered (facemorph.occlusion); False when unknown (NaN)."""
         return bool(texture < COVERED_TEXTURE_RATIO * self._texture_ref)
 
-    def _fit(self, metric: NDArray[np.float64], pose: NDArray[np.float64], t: float, row: int | None = None,
-             texture: float | None = None) -> None:
+    def _fit(self, metric: NDArray[np.float64], iris: NDArray[np.float64], pose: NDArray[np.float64], t: float,
+             row: int | None = None, texture: float | None = None) -> int:
         gen = self.generator
         index = len(self._rows) if row is None else row
         covered = self._covered(self._texture if texture is None else texture)
         self.covered_frames += int(covered)
         res = gen.step(metric, index, grow=not covered)
-        self.last_metric, self.last_fit = metric, res
+        self.last_metric, self.last_fit, self.last_iris, self.last_pose = metric, res, iris, pose
         if row is None:
             row = self._record(t, True, res, pose)
         else:
             self._rows.set_fit(row, res, pose)
         self._rows.set("signal_mm", row, gen.last_signal_mm)
+        if self.eyes is not None:
+            self._rows.set("gaze", row, gaze_angles(iris, self.eyes))
         if self.settings.keep_landmarks:
             self._metric_keep[row] = np.asarray(metric, np.float32)
         if self.settings.refit:
             if self._store is None:
-                self._store = _FrameStore()
+                self._store = FrameStore((NUM_VERTICES, 3))
             self._store.append(metric)
             self._metric_rows.append(row)
+        return row
+
+    def _calibrate_eyes(self, iris: NDArray[np.float64], pose: NDArray[np.float64]) -> None:
+        """Eyeball centres from frames where the subject looks at the camera (facemorph.gaze)."""
+        ok = np.isfinite(iris).all(axis=(1, 2))
+        if ok.any():
+            self.eyes = calibrate_eyes(iris[ok], pose[ok])
 
     def set_neutral(self, metric: NDArray[np.float64]) -> None:
         """Start over from ``metric`` (468, 3) cm as the neutral: the model's shapes are dropped (the
-        studio's "set neutral now"); frames already recorded keep their old weights."""
+        studio's "set neutral now"); frames already recorded keep their old weights. The eyes are
+        calibrated again from the newest frame (the subject is taken to look at the camera)."""
         model = initial_model(check_vertices("metric", metric, NUM_VERTICES), load_canonical_face().faces,
                               self.settings.groups)
         self._neutral_fixed = model.neutral
         self._pending.clear()
         self._texture_ref = self._texture
         self._start_generator(model)
+        if self.last_iris is not None and self.last_pose is not None:
+            self._calibrate_eyes(self.last_iris[None], self.last_pose[None])
         self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
         if self._store is not None:  # old frames were fitted against another neutral: no refit for them
             self._store.close()
@@ -481,7 +323,7 @@ class Capture:
         return span >= self.settings.neutral_seconds
 
     def _calibrate(self) -> None:
-        """Set the neutral from the buffered frames, then fit them all."""
+        """Set the neutral (and the eyeball centres) from the buffered frames, then fit them all."""
         if not self._pending:
             return
         w, h = self.image_size
@@ -500,18 +342,25 @@ class Capture:
             neutral, used_local = estimate_neutral(canon.metric)
             used = np.array([self._pending[i][0] for i in used_local], np.int64)
         self.neutral_frames = used
+        rows = np.array([p[0] for p in self._pending])
         texture = np.array([p[3] for p in self._pending], np.float64)
-        of_neutral = np.isin([p[0] for p in self._pending], used)
+        of_neutral = np.isin(rows, used)
         tex = texture[of_neutral] if of_neutral.any() else texture
         self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
         log.info("neutral set from %d frame(s)", max(len(used), 1))
         model = initial_model(np.asarray(neutral, np.float64), load_canonical_face().faces, self.settings.groups)
         self._start_generator(model)
-        # refine the geometry against the user's own neutral, and fit the buffered frames
+        # refine the geometry against the user's own neutral, calibrate the eyes on the neutral frames
+        # (a resumed take keeps its eyes), and fit the buffered frames
         geom = self.geometry.solve_sequence(lm)
+        if self.eyes is None:
+            sel = of_neutral if of_neutral.any() else np.ones(len(rows), bool)
+            self._calibrate_eyes(geom.iris[sel], geom.pose[sel])
         self.filter.reset()
-        for (row, _, t, tex_i), metric, pose in zip(self._pending, geom.metric, geom.pose, strict=True):
-            self._fit(self.filter.filter(metric, t), pose, t, row, tex_i)
+        self.iris_filter.reset()
+        for (row, _, t, tex_i), metric, iris, pose in zip(self._pending, geom.metric, geom.iris, geom.pose,
+                                                           strict=True):
+            self._fit(self.filter.filter(metric, t), self.iris_filter.filter(iris, t), pose, t, row, tex_i)
         self._pending.clear()
 
     # --- the end ----------------------------------------------------------------------------------
@@ -559,7 +408,6 @@ class Capture:
                       "models": _model_hashes(), "dropped_frames": self.stats.dropped,
                       # the neutral's mouth texture, so a resumed take keeps the covered-mouth check
                       "mouth_texture_ref": self._texture_ref if np.isfinite(self._texture_ref) else None}
-        signal = r["signal_mm"]
         metric = None
         if self.settings.keep_landmarks:
             metric = np.full((t, NUM_VERTICES, 3), np.nan, np.float32)
@@ -572,13 +420,24 @@ class Capture:
             added_at=np.asarray(self.generator.added_at if self.generator else [], np.int64),
             neutral_frames=np.asarray(self.neutral_frames, np.int64), settings=self.settings.as_dict(),
             provenance=provenance, image_size=self.image_size,
-            landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_VERTICES, 3)
+            landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_LANDMARKS, 3)
             if self.settings.keep_landmarks and len(self._landmarks) == t else None,
-            metric=metric, signal_mm=signal)
+            metric=metric, signal_mm=r["signal_mm"], arkit=r["arkit"], tongue_out=r["tongue_out"],
+            gaze=r["gaze"], eye_centres=self.eyes.centres if self.eyes is not None else None)
 
     def close(self) -> None:
         if self._store is not None:
             self._store.close()
+
+
+def _as_478(landmarks: NDArray[np.floating]) -> NDArray[np.float32]:
+    """(478, 3) landmarks; a 468-point input (an older landmarks file) gets NaN iris rows."""
+    lm = np.asarray(landmarks, np.float32)
+    if len(lm) == NUM_LANDMARKS:
+        return lm
+    out = np.full((NUM_LANDMARKS, 3), np.nan, np.float32)
+    out[: len(lm)] = lm
+    return out
 
 
 def _model_hashes() -> dict[str, str]:
@@ -603,7 +462,7 @@ def load_neutral(spec: str) -> NDArray[np.float64]:
 
 def capture(input: str | Path | FrameSource, output: str | Path | None = None, settings: CaptureSettings | None = None,
             resume: bool = False, stop: threading.Event | None = None,
-            on_frame: Callable[[Capture, _Item], None] | None = None, freeze: bool = False,
+            on_frame: Callable[[Capture, LandmarkPacket], None] | None = None, freeze: bool = False,
             **overrides: Any) -> Session:
     """Run the main job on a clip, image folder, image or webcam and return the session.
 
@@ -642,8 +501,8 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
         cap.generator.settings.refine_every = 0
     skip = previous.n_frames if previous is not None and not source.live else 0
     q: queue.Queue = queue.Queue(maxsize=8)
-    worker = threading.Thread(target=_producer, args=(source, cap.make_tracker, q, halt, cap.stats,
-                                                      settings.live or source.live, skip),
+    stage = cap.make_stage()
+    worker = threading.Thread(target=stage.run, args=(source, q, halt, settings.live or source.live, skip),
                               name="facemorph-landmarks", daemon=True)
     t_start = time.perf_counter()
     last_save = time.monotonic()
@@ -675,6 +534,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
             except queue.Empty:
                 pass
         cap.stats.wall = time.perf_counter() - t_start
+        cap.stats.dropped = stage.dropped
     if streamer is not None:
         streamer.close()
     session = _end_take(cap, output, stop, streamed=streamer.sent if streamer is not None else 0)
@@ -708,9 +568,10 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
                       output: str | Path | None = None, settings: CaptureSettings | None = None,
                       stop: threading.Event | None = None, on_frame: Callable[[Capture], None] | None = None,
                       input_name: str = "landmarks", **overrides: Any) -> Session:
-    """The capture after the landmark stage: geometry, filter, fitting and generation on a stream of
-    ``(timestamp_s, image_landmarks (468, 3))`` (NaN rows where there is no face), from a landmarks
-    file or :func:`facemorph.synthetic.landmark_stream`. Autosaves and refits like :func:`capture`."""
+    """The capture after the landmark stage: geometry, filter, gaze, fitting and generation on a stream
+    of ``(timestamp_s, image_landmarks (478, 3) or (468, 3))`` (NaN rows where there is no face; 468
+    points have no gaze), from a landmarks file or :func:`facemorph.synthetic.landmark_stream`.
+    Autosaves and refits like :func:`capture`; there are no ARKit scores (no landmark network ran)."""
     settings = _with_overrides(settings, overrides)
     w, h = (int(image_size[0]), int(image_size[1]))
     if w < 1 or h < 1:
@@ -722,7 +583,7 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
     last_save = time.monotonic()
     t_start = time.perf_counter()
     for i, (t, lm) in enumerate(stream):
-        cap.process(_Item(Frame(shape_only, float(t), i), np.asarray(lm, np.float32), 0.0, 0.0))
+        cap.process(LandmarkPacket(Frame(shape_only, float(t), i), _as_478(lm)))
         if on_frame is not None:
             on_frame(cap)
         if output is not None and time.monotonic() - last_save > settings.autosave_s:

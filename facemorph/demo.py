@@ -33,19 +33,27 @@ DEMO_SIZE_PX = 480
 WARP_STEP_PX = 8
 
 
+#: The demo's gaze segments (radians, facemorph.gaze conventions: yaw > 0 toward the subject's left,
+#: pitch > 0 down), relative to looking at the camera: left, right, up, down.
+DEMO_LOOKS = ((0.35, 0.0), (-0.35, 0.0), (0.0, -0.25), (0.0, 0.25))
+
+
 @dataclass
 class DemoClip:
     """``frames`` (T, h, w, 3) RGB uint8; ``weights`` (T, 4) ground-truth field weights in [0, 1];
-    ``names`` the fields; ``fps``."""
+    ``names`` the fields; ``gaze`` (T, 2, 2) the true gaze per eye (the subject's left, right) as
+    (yaw, pitch) radians in the face frame (facemorph.gaze); ``fps``."""
 
     frames: NDArray[np.uint8]
     weights: NDArray[np.float64]
     names: list[str]
     fps: float
+    gaze: NDArray[np.float64] | None = None
 
 
 def demo_schedule(fps: float = DEMO_FPS) -> tuple[NDArray[np.float64], list[str]]:
-    """(T, 4) weights: 2 s neutral, each field alone twice (rise, hold, fall), then two combinations."""
+    """(T, 4) weights: 2 s neutral, each field alone twice (rise, hold, fall), then two combinations,
+    then 4 s of neutral face while the eyes look around (:func:`demo_looks`)."""
     names = list(DEMO_FIELDS)
 
     def bump(n: int) -> NDArray[np.float64]:
@@ -64,7 +72,20 @@ def demo_schedule(fps: float = DEMO_FPS) -> tuple[NDArray[np.float64], list[str]
         for j in combo:
             seg[:, j] = bump(n)
         segs += [seg, np.zeros((int(0.3 * fps), 4))]
+    segs.append(np.zeros((len(DEMO_LOOKS) * int(1.0 * fps), 4)))
     return np.concatenate(segs), names
+
+
+def demo_looks(t: int, fps: float = DEMO_FPS) -> NDArray[np.float64]:
+    """(t, 2) gaze offsets (yaw, pitch) in radians from looking at the camera: zero, then the last
+    ``len(DEMO_LOOKS)`` seconds look left, right, up and down in turn (smooth 1 s bumps)."""
+    out = np.zeros((t, 2))
+    n = int(1.0 * fps)
+    start = t - len(DEMO_LOOKS) * n
+    bump = np.sin(np.linspace(0, np.pi, n)) ** 2
+    for j, look in enumerate(DEMO_LOOKS):
+        out[start + j * n : start + (j + 1) * n] = bump[:, None] * np.asarray(look)
+    return out
 
 
 def _field_stack() -> NDArray[np.float64]:
@@ -123,6 +144,7 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
     """Synthesise the demo clip (see the module doc)."""
     import cv2
 
+    from .gaze import EYES, IRIS_ROWS, calibrate_eyes, gaze_angles, gaze_rotation
     from .landmarks import FaceTracker
 
     image = demo_photo() if image is None else image
@@ -136,6 +158,16 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
     weights, names = demo_schedule(fps)
     fields = _field_stack()
     t = len(weights)
+    # the eyes: the photo looks at the camera; the schedule turns both eyes about their centres from
+    # there, carrying the photo's own iris points (so the iris keeps its size in the image)
+    eyes = calibrate_eyes(g0.iris, g0.pose)
+    rest = gaze_angles(g0.iris[0], eyes)
+    gaze = rest[None] + demo_looks(t, fps)[:, None, :]
+    turn = gaze_rotation(gaze[..., 0], gaze[..., 1]) @ np.swapaxes(gaze_rotation(rest[:, 0], rest[:, 1]), -1, -2)
+    iris_t = np.empty((t, 10, 3))
+    for e, side in enumerate(EYES):
+        rel = g0.iris[0, IRIS_ROWS[side]] - eyes.centres[e]
+        iris_t[:, IRIS_ROWS[side]] = np.einsum("tij,kj->tki", turn[:, e], rel) + eyes.centres[e]
     rng = np.random.default_rng(seed)
     phase = rng.uniform(0, 2 * np.pi, 3)
     inner = load_canonical_face().regions["lips_inner"]
@@ -148,10 +180,11 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
     gh, gw = -(-h // step), -(-w // step)
     gy, gx = np.mgrid[0:gh, 0:gw].astype(np.float64) * step + step / 2.0
     grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    centres = np.vstack([lm0[:, :2], border])
+    mesh = slice(0, len(m0))
+    centres = np.vstack([lm0[mesh, :2], border])
     warp = ThinPlateWarp(centres, grid, smoothing=0.1)
     regions = load_canonical_face().regions
-    eyes = [regions["left_eye_contour"], regions["right_eye_contour"]]
+    contours = [regions[f"{side}_eye_contour"] for side in EYES]
     # lid skin colour: a patch of the photo halfway between each upper lid and its brow
     lids = []
     for side in ("left", "right"):
@@ -174,7 +207,7 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
         opened = geom.project(m - weights[i, 3] * fields[3], pose)[:, :2] if weights[i, 3] > 0.05 else target
         # forward motion of the photo's points, interpolated over the image; the backward map
         # (output pixel -> photo pixel) is its fixed-point inverse, src = x - d(src)
-        motion = np.vstack([target - lm0[:, :2], np.zeros_like(border)])
+        motion = np.vstack([target - lm0[mesh, :2], np.zeros_like(border)])
         d = warp.field(motion).reshape(gh, gw, 2).astype(np.float32)
         # backward map by fixed point on the coarse grid: src = g - d(src); lookups in grid units
         bx, by = d[..., 0].copy(), d[..., 1].copy()
@@ -186,12 +219,14 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
         fx = xs - cv2.resize(bx, (gw * step, gh * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
         fy = ys - cv2.resize(by, (gw * step, gh * step), interpolation=cv2.INTER_LINEAR)[:h, :w]
         out = cv2.remap(image, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out = _turn_eyes(out, geom.project(iris_t[i], pose)[:, :2], geom.project(g0.iris[0], pose)[:, :2],
+                         [target[c] for c in contours])
         fills = []
         if weights[i, 0] > 0.05:  # an open mouth shows its dark interior
             fills.append((inner, np.array([40, 18, 20], np.float32), min(1.0, 3 * weights[i, 0]), target))
         if weights[i, 3] > 0.05:  # closing lids cover the open eye with skin, the lashes at the lid
             alpha = float(np.clip(1.6 * weights[i, 3], 0, 1))
-            fills += [(eye, lid, alpha, opened) for eye, lid in zip(eyes, lids, strict=True)]
+            fills += [(eye, lid, alpha, opened) for eye, lid in zip(contours, lids, strict=True)]
         for ring, colour, alpha, where in fills:
             poly = np.round((where[ring] - 0.5) * 4).astype(np.int32)
             mask = np.zeros((h, w), np.uint8)
@@ -204,7 +239,41 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
                 lid_line = np.round((target[regions[f"{side}_eye_upper_lid"]] - 0.5) * 4).astype(np.int32)
                 cv2.polylines(out, [lid_line], False, lash, 2, cv2.LINE_AA, shift=2)
         frames[i] = out
-    return DemoClip(frames, weights, names, fps)
+    return DemoClip(frames, weights, names, fps, gaze)
+
+
+def _turn_eyes(image: NDArray[np.uint8], iris_px: NDArray[np.float64], rest_px: NDArray[np.float64],
+               openings: list[NDArray[np.float64]]) -> NDArray[np.uint8]:
+    """Move each iris inside its eye opening: pixels within the opening (target lid contour, (c, 2)
+    px) are taken from ``iris - rest`` back, fully over the iris and fading to nothing 1.8 iris radii
+    out, so the iris slides over the white and under the lids. ``iris_px``/``rest_px`` are the (10, 2)
+    iris points (network order) where the gaze puts them and where the rest gaze would."""
+    import cv2
+
+    from .gaze import EYES, IRIS_ROWS
+
+    out = image.copy()
+    h, w = image.shape[:2]
+    for side, opening in zip(EYES, openings, strict=True):
+        rows = IRIS_ROWS[side]
+        c, c0 = iris_px[rows][0], rest_px[rows][0]
+        d = c - c0
+        r_iris = float(np.linalg.norm(iris_px[rows][1:] - c, axis=1).mean())
+        if np.hypot(*d) < 0.05 or r_iris < 1.0:
+            continue
+        x0, y0 = np.floor(opening.min(axis=0) - 2).astype(int).clip(0)
+        x1, y1 = np.minimum(np.ceil(opening.max(axis=0) + 2).astype(int), [w, h])
+        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float32) + 0.5
+        u = np.clip((np.hypot(xs - c[0], ys - c[1]) - r_iris) / (0.8 * r_iris), 0.0, 1.0)
+        fall = (1.0 - u**2) ** 2
+        mapx, mapy = xs - d[0] * fall - 0.5, ys - d[1] * fall - 0.5
+        moved = cv2.remap(image, mapx.astype(np.float32), mapy.astype(np.float32), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT)
+        mask = np.zeros((h, w), np.uint8)
+        cv2.fillPoly(mask, [np.round((opening - 0.5) * 4).astype(np.int32)], 255, cv2.LINE_AA, shift=2)
+        a = cv2.GaussianBlur(mask, (3, 3), 0)[y0:y1, x0:x1, None].astype(np.float32) / 255.0
+        out[y0:y1, x0:x1] = (out[y0:y1, x0:x1] * (1 - a) + moved * a).astype(np.uint8)
+    return out
 
 
 def write_clip(path: Path, clip: DemoClip) -> Path:

@@ -27,6 +27,8 @@ from .canonical import NUM_VERTICES, load_canonical_face
 from .procrustes import weighted_similarity
 from .validation import check_range, check_vertices
 
+#: Landmarks with the 10 iris points after the 468 mesh points.
+NUM_WITH_IRIS = 478
 #: MediaPipe's default vertical field of view for face geometry (degrees).
 DEFAULT_VERTICAL_FOV_DEG = 63.0
 #: Tukey biweight cut-off (cm) for residuals of the rigid fit: landmark noise is ~0.05-0.1 cm and
@@ -51,12 +53,17 @@ class GeometryResult:
     scale : (T,) float64
         Image pixels per cm at the face's depth (``f / d0``); NaN where no face.
     found : (T,) bool
+    iris : (T, 10, 3) float64
+        The 10 iris points (468-477 of the landmark network: the subject's right iris centre and
+        rim, then the left) in cm in the face frame; NaN where no face or when the landmarks have
+        no iris points (468-point input).
     """
 
     metric: NDArray[np.float64]
     pose: NDArray[np.float64]
     scale: NDArray[np.float64]
     found: NDArray[np.bool_]
+    iris: NDArray[np.float64] | None = None
 
     @property
     def rotation(self) -> NDArray[np.float64]:
@@ -119,18 +126,23 @@ class FaceGeometry:
         return q
 
     def solve_sequence(self, landmarks: NDArray[np.floating], robust: bool = True) -> GeometryResult:
-        """Pose and metric landmarks for (T, 468, 3) or (468, 3) image landmarks (NaN rows = no face)."""
+        """Pose and metric landmarks for (T, 478, 3), (T, 468, 3), (478, 3) or (468, 3) image landmarks
+        (NaN rows = no face). The pose comes from the 468 mesh points; the iris points, when given,
+        are carried into the face frame with them."""
         lm = np.asarray(landmarks, np.float64)
         single = lm.ndim == 2
         if single:
             lm = lm[None]
-        if lm.ndim != 3 or lm.shape[1:] != (NUM_VERTICES, 3):
-            raise ValueError(f"landmarks: expected (T, {NUM_VERTICES}, 3) image pixels, got {lm.shape}")
+        if lm.ndim != 3 or lm.shape[1:] not in ((NUM_VERTICES, 3), (NUM_WITH_IRIS, 3)):
+            raise ValueError(f"landmarks: expected (T, {NUM_WITH_IRIS}, 3) or (T, {NUM_VERTICES}, 3) image pixels, "
+                             f"got {lm.shape}")
         t_all = len(lm)
-        found = np.isfinite(lm).all(axis=(1, 2))
+        has_iris = lm.shape[1] == NUM_WITH_IRIS
+        found = np.isfinite(lm[:, :NUM_VERTICES]).all(axis=(1, 2))
         metric = np.full((t_all, NUM_VERTICES, 3), np.nan)
         pose = np.full((t_all, 4, 4), np.nan)
         scale = np.full(t_all, np.nan)
+        iris = np.full((t_all, NUM_WITH_IRIS - NUM_VERTICES, 3), np.nan)
         if found.any():
             q = self.rays(lm[found])
             if len(q) == 1:  # the live path: one frame, plain matrix products
@@ -140,15 +152,17 @@ class FaceGeometry:
                 s, rot, t = self._fit_many(q, robust)
             d0 = 1.0 / s
             # metric = R^T (d0 q - d0 t): the landmarks in the face frame, cm
-            metric[found] = np.einsum("tji,tnj->tni", rot, d0[:, None, None] * (q - t[:, None]))
+            face = np.einsum("tji,tnj->tni", rot, d0[:, None, None] * (q - t[:, None]))
+            metric[found] = face[:, :NUM_VERTICES]
+            if has_iris:
+                iris[found] = face[:, NUM_VERTICES:]
             p = np.zeros((len(q), 4, 4))
             p[:, :3, :3] = rot
             p[:, :3, 3] = d0[:, None] * t
             p[:, 3, 3] = 1.0
             pose[found] = p
             scale[found] = self.focal * s
-        res = GeometryResult(metric, pose, scale, found)
-        return res
+        return GeometryResult(metric, pose, scale, found, iris)
 
     def _fit_many(self, q: NDArray[np.float64], robust: bool):
         idx = self._rigid

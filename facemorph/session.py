@@ -6,7 +6,7 @@ read with ``allow_pickle=False``). Keys:
 =====================  ==========================  ==============================================
 key                    shape, dtype                meaning
 =====================  ==========================  ==============================================
-``session_format``     () int64                    layout version (this is version 1)
+``session_format``     () int64                    layout version (this is version 2; 1 is read too)
 ``model.*``            see BlendshapeModel.arrays  neutral, deltas, names, faces, group_weights, ...
 ``timestamps``         (T,) float64                seconds
 ``found``              (T,) bool                   a face was found and fitted
@@ -20,10 +20,20 @@ key                    shape, dtype                meaning
 ``settings``           () str                      JSON: capture and generation settings
 ``provenance``         () str                      JSON: input, facemorph version, model hashes, date
 ``image_size``         (2,) int64                  width, height in pixels
-``landmarks``          (T, 468, 3) float32         optional (--keep-landmarks): image pixels
+``landmarks``          (T, 478, 3) float32         optional (--keep-landmarks): image pixels, 468
+                                                   mesh points then 10 iris points ((T, 468, 3) in
+                                                   version 1)
 ``metric``             (T, 468, 3) float32         optional (--keep-landmarks): cm, face frame
 ``signal_mm``          (T,) float64                optional: what generation compared with the
                                                    threshold at capture time (mm)
+``arkit``              (T, 52) float32             optional: MediaPipe's ARKit scores in [0, 1]
+                                                   (the blendshape network); NaN rows where no face
+``arkit_names``        (52,) str                   their names (``_neutral`` first; subject's sides)
+``tongue_out``         (T,) float32                optional: the landmark network's tongue-out score
+``gaze``               (T, 2, 2) float32           optional: per eye (the subject's left, right) the
+                                                   (yaw, pitch) in radians in the face frame
+                                                   (facemorph.gaze); NaN where no face or no iris
+``eye_centres``        (2, 3) float64              optional: eyeball centres, cm, face frame
 =====================  ==========================  ==============================================
 """
 
@@ -40,8 +50,12 @@ from numpy.typing import NDArray
 from .blendshapes.model import BlendshapeModel
 from .files import load_npz, save_npz, scalar_int
 
-SESSION_FORMAT_VERSION = 1
+SESSION_FORMAT_VERSION = 2
 PER_FRAME = ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm", "sse_cm2", "group_rms_mm")
+#: Optional per-frame arrays: name -> per-row shape.
+OPTIONAL_PER_FRAME = {"signal_mm": (), "arkit": (52,), "tongue_out": (), "gaze": (2, 2)}
+#: Landmark rows a session may keep: 478 (mesh and iris) or 468 (format 1).
+LANDMARK_COUNTS = (478, 468)
 
 
 @dataclass
@@ -65,6 +79,10 @@ class Session:
     landmarks: NDArray[np.float32] | None = None
     metric: NDArray[np.float32] | None = None
     signal_mm: NDArray[np.float64] | None = None
+    arkit: NDArray[np.float32] | None = None
+    tongue_out: NDArray[np.float32] | None = None
+    gaze: NDArray[np.float32] | None = None
+    eye_centres: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         t = len(self.timestamps)
@@ -76,12 +94,16 @@ class Session:
             if value.shape != shape:
                 raise ValueError(f"{name}: expected shape {shape} for {t} frames, {k} shapes, {g} groups; "
                                  f"got {value.shape}")
-        if self.signal_mm is not None and np.shape(self.signal_mm) != (t,):
-            raise ValueError(f"signal_mm: expected shape ({t},), got {np.shape(self.signal_mm)}")
-        for name in ("landmarks", "metric"):
+        for name, tail in OPTIONAL_PER_FRAME.items():
             value = getattr(self, name)
-            if value is not None and np.asarray(value).shape != (t, self.model.n_vertices, 3):
-                raise ValueError(f"{name}: expected shape ({t}, {self.model.n_vertices}, 3), got {np.shape(value)}")
+            if value is not None and np.shape(value) != (t, *tail):
+                raise ValueError(f"{name}: expected shape {(t, *tail)}, got {np.shape(value)}")
+        if self.metric is not None and np.shape(self.metric) != (t, self.model.n_vertices, 3):
+            raise ValueError(f"metric: expected shape ({t}, {self.model.n_vertices}, 3), got {np.shape(self.metric)}")
+        if self.landmarks is not None and np.shape(self.landmarks) not in ((t, n, 3) for n in LANDMARK_COUNTS):
+            raise ValueError(f"landmarks: expected shape ({t}, 478, 3), got {np.shape(self.landmarks)}")
+        if self.eye_centres is not None and np.shape(self.eye_centres) != (2, 3):
+            raise ValueError(f"eye_centres: expected shape (2, 3), got {np.shape(self.eye_centres)}")
         w = np.asarray(self.weights)
         ok = np.isfinite(w)
         if ok.any() and (w[ok].min() < 0 or w[ok].max() > 1):
@@ -112,8 +134,16 @@ class Session:
             out["landmarks"] = np.asarray(self.landmarks, np.float32)
         if self.metric is not None:
             out["metric"] = np.asarray(self.metric, np.float32)
-        if self.signal_mm is not None:
-            out["signal_mm"] = np.asarray(self.signal_mm, np.float64)
+        for name in OPTIONAL_PER_FRAME:
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = np.asarray(value, np.float64 if name == "signal_mm" else np.float32)
+        if self.arkit is not None:
+            from .landmarks.arkit import ARKIT_NAMES
+
+            out["arkit_names"] = np.array(ARKIT_NAMES, dtype=np.str_)
+        if self.eye_centres is not None:
+            out["eye_centres"] = np.asarray(self.eye_centres, np.float64)
         return out
 
     def save(self, path: str | Path) -> Path:
@@ -136,6 +166,11 @@ class Session:
         if missing:
             raise ValueError(f"{path}: missing arrays {missing}")
         model = BlendshapeModel.from_arrays({k[6:]: v for k, v in data.items() if k.startswith("model.")}, str(path))
+        if "arkit" in data and "arkit_names" in data:
+            from .landmarks.arkit import ARKIT_NAMES
+
+            if tuple(str(x) for x in np.atleast_1d(data["arkit_names"])) != ARKIT_NAMES:
+                raise ValueError(f"{path}: arkit_names: expected MediaPipe's 52 names in order")
         try:
             settings = json.loads(str(data.get("settings", "{}")))
             provenance = json.loads(str(data.get("provenance", "{}")))
@@ -147,7 +182,9 @@ class Session:
                        neutral_frames=data.get("neutral_frames", np.zeros(0, np.int64)),
                        settings=settings, provenance=provenance,
                        image_size=tuple(int(x) for x in data.get("image_size", np.zeros(2, np.int64))),
-                       landmarks=data.get("landmarks"), metric=data.get("metric"), signal_mm=data.get("signal_mm"))
+                       landmarks=data.get("landmarks"), metric=data.get("metric"),
+                       eye_centres=data.get("eye_centres"),
+                       **{name: data.get(name) for name in OPTIONAL_PER_FRAME})
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None
 

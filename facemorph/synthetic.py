@@ -15,6 +15,8 @@ from numpy.typing import NDArray
 
 from .canonical import NUM_VERTICES, load_canonical_face
 
+#: The outer and inner mouth corners (landmark indices), shared by the upper and lower lip regions.
+MOUTH_CORNERS = (61, 291, 78, 308)
 FIELD_NAMES = ("jaw_open", "smile_left", "smile_right", "brow_raise", "blink_left", "blink_right", "pucker")
 
 
@@ -34,6 +36,8 @@ def expression_fields() -> dict[str, NDArray[np.float64]]:
     lower_lip = face.region_mask("lower_lip")
     below = np.clip((mouth_y - v[:, 1]) / 1.0, 0, 1) * _falloff(np.abs(v[:, 0]), 7.5)
     below[lower_lip] = 1.0
+    # the mouth corners belong to both lips: they drop half way, as a real jaw opens
+    below[list(MOUTH_CORNERS)] = 0.5
     jaw = np.zeros_like(v)
     jaw[:, 1] = -1.5 * below
     jaw[:, 2] = -0.3 * below

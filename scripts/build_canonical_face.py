@@ -6,8 +6,8 @@ Inputs, and where each comes from:
    Apache-2.0 wheel, ``mediapipe==0.10.14`` (``mediapipe/python/solutions/face_mesh_connections.py``),
    taken with ``pip download --no-deps`` from PyPI. Only the index chains of the face oval, lips, eyes,
    brows and nose are used; MediaPipe's mesh (OBJ) and tessellation are not.
-2. Vertex positions: the project's own landmark network (facemorph.landmarks, the MediaPipe Face Mesh
-   network on onnxruntime) run on real near-neutral faces:
+2. Vertex positions: the project's own landmark network (facemorph.landmarks: MediaPipe
+   FaceLandmarker's 478-point network, of which the 468 mesh points) run on real near-neutral faces:
    - scikit-image's ``astronaut.png`` and matplotlib's ``grace_hopper.jpg`` (public domain, in the wheels);
    - when ``--shared`` points at the shared data, the most neutral frames of each clip in
      ``videos/`` (never committed: only the averaged positions are).
@@ -44,6 +44,8 @@ from facemorph.sources import open_source, sample_image  # noqa: E402
 log = logging.getLogger("build_canonical_face")
 
 IPD_CM = 6.3
+#: The landmark network's mesh points (the iris points 468-477 are not mesh vertices).
+MESH_POINTS = 468
 MEDIAPIPE_WHEEL = "mediapipe==0.10.14"
 #: Neutral frames kept per clip, and the mouth/eye thresholds (fractions of face width) for "neutral".
 FRAMES_PER_CLIP = 40
@@ -133,13 +135,13 @@ def collect_faces(shared: Path | None, tracker: FaceTracker) -> tuple[list[tuple
         image = sample_image(name)
         r = tracker(image)
         if r.found:
-            samples.append((r.landmarks.astype(np.float64), image.shape[1], image.shape[0]))
+            samples.append((r.landmarks[:MESH_POINTS].astype(np.float64), image.shape[1], image.shape[0]))
             provenance.append(f"sample:{name}")
     videos = sorted((shared / "videos").glob("*.mp4")) if shared else []
     for video in videos:
         tracker.reset()
         track = track_landmarks(open_source(video), tracker)
-        lm = track.landmarks[track.found]
+        lm = track.landmarks[track.found][:, :MESH_POINTS]  # the mesh; the iris points are not vertices
         if len(lm) < 10:
             continue
         clips.append((lm, track.width, track.height))

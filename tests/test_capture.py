@@ -222,7 +222,7 @@ def test_cli_capture_info_fit_render(demo_clip, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     for key in ("frames", "faces_found", "blendshapes", "rms_mm_median", "rms_mm_p95", "fps", "fps_by_stage"):
         assert key in summary
-    assert set(summary["fps_by_stage"]) == {"decode", "landmarks", "geometry", "fit"}
+    assert set(summary["fps_by_stage"]) == {"decode", "landmarks", "arkit", "geometry", "fit"}
     assert main(["capture", str(path), "-o", str(out)]) == 2  # exists: refuses without --resume/--force
     assert "exists" in capsys.readouterr().err
     assert main(["info", str(out)]) == 0

@@ -137,12 +137,19 @@ def test_validation():
     assert metric_landmarks(np.full((1, 468, 3), np.nan), 640, 480).found.tolist() == [False]
 
 
+#: Median per-landmark std of the rigid region after pose removal (mm).
+RIGID_STD_MM = 1.1
+
+
 def test_rigid_region_is_stable_on_real_clips(shared_data, tracker):
-    """After pose removal the rigid landmarks stay put: median per-landmark std <= 1 mm on every clip.
+    """After pose removal the rigid landmarks stay put: median per-landmark std <= 1.1 mm on every clip.
 
     The rigid region is the data-learned one (rigid weight > 0.5: the landmarks that move least
     relative to the skull). The named forehead/nose-bridge/temple regions measure 1.6 mm (the forehead
-    follows raised brows, the temples slide along the silhouette): see the README.
+    follows raised brows, the temples slide along the silhouette): see the README. Measured with
+    FaceLandmarker's network: 1.05, 0.74 and 0.34 mm (liveportrait_d3 with its head turns, d9, MEAD);
+    the replaced 468-point network gave 0.75, 0.52 and 0.28 mm, its rigid set holding the upper lids
+    that it never moved (the bound was 1 mm then).
     """
     from facemorph.landmarks import track_landmarks
     from facemorph.sources import open_source
@@ -155,4 +162,4 @@ def test_rigid_region_is_stable_on_real_clips(shared_data, tracker):
         res = FaceGeometry(track.width, track.height).solve_sequence(track.landmarks)
         m = res.metric[res.found][:, rigid]
         std_mm = 10 * np.sqrt(((m - m.mean(axis=0)) ** 2).sum(axis=2).mean(axis=0))
-        assert float(np.median(std_mm)) <= 1.0, clip.name
+        assert float(np.median(std_mm)) <= RIGID_STD_MM, clip.name

@@ -23,7 +23,8 @@ def test_one_face_anatomically_sane(request, fresh, photo):
     assert result.found and result.presence > 0.9
     assert len(fresh.detect(image)) == 1
     lm = result.landmarks
-    assert lm.shape == (468, 3) and lm.dtype == np.float32
+    assert lm.shape == (478, 3) and lm.dtype == np.float32
+    assert np.isfinite(lm).all() and 0 <= result.tongue_out < 0.5
     eyes_y = (lm[33, 1] + lm[263, 1]) / 2
     assert eyes_y < lm[1, 1] < lm[13, 1]  # eyes above the nose tip, nose above the mouth (y down)
     assert lm[263, 0] > lm[33, 0]  # the subject's left eye at larger image x
@@ -55,7 +56,7 @@ def test_rotated_and_scaled_photo_gives_same_landmarks(fresh, astronaut, angle, 
     warped, m = _warp(astronaut, angle, scale)
     got = fresh(warped)
     assert got.found
-    back = np.linalg.solve(m, np.vstack([got.landmarks[:, :2].T, np.ones(468)]))[:2].T
+    back = np.linalg.solve(m, np.vstack([got.landmarks[:, :2].T, np.ones(478)]))[:2].T
     err = np.linalg.norm(back - ref[:, :2], axis=1).mean()
     assert err < TRANSFORM_TOL_IOD * inter_ocular(ref)
 

@@ -286,7 +286,7 @@ def test_hard_frames_are_gaps_or_fits_never_crashes(astronaut, grace_hopper):
         canvas[50:250, b : b + 200] = cv2.resize(face_b, (200, 200))
         frames.append(canvas)
     track = track_landmarks([Frame(f, i / 30, i) for i, f in enumerate(frames)], FaceTracker(), decode_thread=False)
-    assert track.landmarks.shape[1:] == (468, 3)
+    assert track.landmarks.shape[1:] == (478, 3)
     for found, lm in zip(track.found, track.landmarks, strict=True):
         assert np.isfinite(lm).all() if found else np.isnan(lm).all()
     assert track.found[1]  # a frame-filling face is found

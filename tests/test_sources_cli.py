@@ -122,7 +122,7 @@ def test_cli_landmarks_on_a_clip(tmp_path, astronaut, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["frames"] == 10 and summary["faces_found"] == 10
     data = load_npz(out)
-    assert data["landmarks"].shape == (10, 468, 3) and data["landmarks"].dtype == np.float32
+    assert data["landmarks"].shape == (10, 478, 3) and data["landmarks"].dtype == np.float32
     assert data["presence"].shape == (10,) and data["timestamps"].dtype == np.float64
     assert int(data["width"]) == 512 and int(data["height"]) == 512
     assert data["metric"].shape == (10, 468, 3) and data["metric"].dtype == np.float32

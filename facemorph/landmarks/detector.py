@@ -112,19 +112,21 @@ def weighted_nms(values: NDArray[np.floating], scores: NDArray[np.floating],
 
 
 class FaceDetector:
-    """BlazeFace short range on onnxruntime, with a preallocated letterbox buffer.
+    """BlazeFace short range (FaceLandmarker's detector), with a preallocated letterbox buffer.
 
     Parameters
     ----------
     min_score
         Detection score threshold in [0, 1].
     threads
-        onnxruntime intra-op threads.
+        Intra-op threads of the network.
+    backend
+        :data:`~facemorph.landmarks.networks.BACKENDS`.
     """
 
     def __init__(self, min_score: float = MIN_SCORE, threads: int = 1, model_folder=None,
-                 flush_denormals: bool = False) -> None:
-        self.net = DetectorNet(model_folder, threads, flush_denormals)
+                 flush_denormals: bool = False, backend: str | None = None) -> None:
+        self.net = DetectorNet(model_folder, threads, flush_denormals, backend)
         self.anchors = ssd_anchors()
         self.min_score = min_score
         self._buffer = np.zeros((DETECTOR_SIZE, DETECTOR_SIZE, 3), np.uint8)

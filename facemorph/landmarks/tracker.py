@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from ..sources import Frame, FrameSource, prefetch
 from ..tolerances import LOGIT_CLIP
 from .detector import MIN_SCORE, Detection, FaceDetector
-from .networks import LANDMARK_SIZE, NUM_LANDMARKS, LandmarkNet
+from .networks import NUM_LANDMARKS, NUM_MESH, LandmarkNet, LegacyLandmarkNet
 from .roi import Roi, crop, crop_points_to_image, roi_from_landmarks
 
 log = logging.getLogger(__name__)
@@ -28,6 +28,9 @@ log = logging.getLogger(__name__)
 #: MediaPipe's face-presence threshold on the landmark network's sigmoid score.
 MIN_PRESENCE = 0.5
 ORIENTATIONS = ("none", "auto")
+#: The landmark networks the tracker can run: FaceLandmarker's (478 points, the default) and the
+#: replaced 468-point Face Mesh (benchmarks only; its iris rows are NaN).
+LANDMARK_MODELS = {"face_landmarks_detector": LandmarkNet, "face_landmark_v1": LegacyLandmarkNet}
 
 
 @dataclass
@@ -36,8 +39,9 @@ class FrameLandmarks:
 
     Attributes
     ----------
-    landmarks : (468, 3) float32
-        Image pixels (x, y; z in the x scale); NaN when no face.
+    landmarks : (478, 3) float32
+        Image pixels (x, y; z in the x scale): the 468 mesh points, then the 10 iris points
+        (468-472 the subject's right iris: centre, then its rim; 473-477 the left); NaN when no face.
     presence : float
         Face-presence score in [0, 1]; 0 when no face.
     roi : (4,) float64
@@ -46,6 +50,8 @@ class FrameLandmarks:
         Seconds.
     detected : bool
         The detector ran on this frame (the track was new or lost).
+    tongue_out : float
+        The landmark network's tongue-out score in [0, 1]; NaN when no face.
     """
 
     landmarks: NDArray[np.float32]
@@ -53,6 +59,7 @@ class FrameLandmarks:
     roi: NDArray[np.float64]
     timestamp: float
     detected: bool
+    tongue_out: float = float("nan")
 
     @property
     def found(self) -> bool:
@@ -61,7 +68,7 @@ class FrameLandmarks:
     @classmethod
     def empty(cls, timestamp: float, detected: bool) -> FrameLandmarks:
         return cls(np.full((NUM_LANDMARKS, 3), np.nan, np.float32), 0.0,
-                   np.full(4, np.nan), timestamp, detected)
+                   np.full(4, np.nan), timestamp, detected, float("nan"))
 
 
 def _sigmoid(logit: float) -> float:
@@ -79,7 +86,7 @@ def _rotation_maps(w: int, h: int) -> list[tuple[int, NDArray[np.float64]]]:
 
 
 class FaceTracker:
-    """Face detection plus Face Mesh landmarks with ROI tracking, on onnxruntime.
+    """Face detection plus FaceLandmarker's 478 landmarks with ROI tracking.
 
     Parameters
     ----------
@@ -93,15 +100,20 @@ class FaceTracker:
         tracker itself follows any roll). ``"auto"``: when nothing is found upright, also search the
         image turned by 90, 180 and 270 degrees.
     threads
-        onnxruntime intra-op threads per network.
+        Intra-op threads per network.
     flush_denormals
-        Faster networks (~9%), but onnxruntime then leaves flush-to-zero set on the calling thread:
-        use it on a thread of its own (the capture does).
+        Faster networks on onnxruntime (~9%), but it then leaves flush-to-zero set on the calling
+        thread: use it on a thread of its own (the capture does).
+    backend
+        ``"auto"``, ``"onnxruntime"`` or ``"openvino"`` (:mod:`facemorph.landmarks.networks`).
+    landmark_model
+        A key of :data:`LANDMARK_MODELS`.
     """
 
     def __init__(self, max_faces: int = 1, min_presence: float = MIN_PRESENCE,
                  min_detection: float = MIN_SCORE, orientation: str = "none", threads: int = 1,
-                 model_folder=None, flush_denormals: bool = False) -> None:
+                 model_folder=None, flush_denormals: bool = False, backend: str | None = None,
+                 landmark_model: str = "face_landmarks_detector") -> None:
         if max_faces < 1:
             raise ValueError(f"max_faces: expected >= 1, got {max_faces}")
         if orientation not in ORIENTATIONS:
@@ -109,9 +121,11 @@ class FaceTracker:
         self.max_faces = int(max_faces)
         self.min_presence = float(min_presence)
         self.orientation = orientation
-        self.detector = FaceDetector(min_detection, threads, model_folder, flush_denormals)
-        self.mesh = LandmarkNet(model_folder, threads, flush_denormals)
-        self._crop = np.zeros((LANDMARK_SIZE, LANDMARK_SIZE, 3), np.uint8)
+        if landmark_model not in LANDMARK_MODELS:
+            raise ValueError(f"landmark_model: expected one of {sorted(LANDMARK_MODELS)}, got {landmark_model!r}")
+        self.detector = FaceDetector(min_detection, threads, model_folder, flush_denormals, backend)
+        self.mesh = LANDMARK_MODELS[landmark_model](model_folder, threads, flush_denormals, backend)
+        self._crop = np.zeros((self.mesh.size, self.mesh.size, 3), np.uint8)
         self._rois: list[Roi | None] = [None] * self.max_faces
         self._last_centre: list[NDArray[np.float64] | None] = [None] * self.max_faces
         self.detector_runs = 0
@@ -121,11 +135,13 @@ class FaceTracker:
         self._rois = [None] * self.max_faces
         self._last_centre = [None] * self.max_faces
 
-    def landmarks_in(self, image: NDArray[np.uint8], roi: Roi) -> tuple[NDArray[np.float32], float]:
-        """Run the mesh network on one ROI: (468, 3) image landmarks and the presence score."""
-        crop(image, roi, LANDMARK_SIZE, self._crop)
-        points, logit = self.mesh(self._crop)
-        return crop_points_to_image(points, roi, LANDMARK_SIZE), _sigmoid(logit)
+    def landmarks_in(self, image: NDArray[np.uint8], roi: Roi) -> tuple[NDArray[np.float32], float, float]:
+        """Run the landmark network on one ROI: (478, 3) image landmarks, the presence score and the
+        tongue-out score."""
+        size = self.mesh.size
+        crop(image, roi, size, self._crop)
+        points, logit, tongue = self.mesh(self._crop)
+        return crop_points_to_image(points, roi, size), _sigmoid(logit), tongue
 
     def detect(self, image: NDArray[np.uint8]) -> list[Detection]:
         """Detections in image coordinates, with the orientation search when enabled."""
@@ -167,10 +183,10 @@ class FaceTracker:
             if roi is None:
                 continue
             if roi.inside(w, h):
-                lm, presence = self.landmarks_in(image, roi)
+                lm, presence, tongue = self.landmarks_in(image, roi)
                 if presence >= self.min_presence:
-                    results[slot] = FrameLandmarks(lm, presence, roi.as_array(), timestamp, False)
-                    self._rois[slot] = roi_from_landmarks(lm)
+                    results[slot] = FrameLandmarks(lm, presence, roi.as_array(), timestamp, False, tongue)
+                    self._rois[slot] = roi_from_landmarks(lm[:NUM_MESH])
                     self._last_centre[slot] = np.array([roi.cx, roi.cy])
                     continue
             self._rois[slot] = None
@@ -187,11 +203,11 @@ class FaceTracker:
                     continue
                 detections = [d for d in detections if d is not det]
                 roi = det.roi()
-                lm, presence = self.landmarks_in(image, roi)
+                lm, presence, tongue = self.landmarks_in(image, roi)
                 if presence < self.min_presence:
                     continue
-                results[slot] = FrameLandmarks(lm, presence, roi.as_array(), timestamp, True)
-                self._rois[slot] = roi_from_landmarks(lm)
+                results[slot] = FrameLandmarks(lm, presence, roi.as_array(), timestamp, True, tongue)
+                self._rois[slot] = roi_from_landmarks(lm[:NUM_MESH])
                 self._last_centre[slot] = np.array([roi.cx, roi.cy])
                 taken.append(self._last_centre[slot])
         return [r if r is not None else FrameLandmarks.empty(timestamp, detected) for r in results]
@@ -207,8 +223,8 @@ class LandmarkTrack:
 
     Attributes
     ----------
-    landmarks : (T, 468, 3) float32
-        Image pixels; NaN rows where there is no face.
+    landmarks : (T, 478, 3) float32
+        Image pixels (468 mesh points, then 10 iris points); NaN rows where there is no face.
     presence : (T,) float32
     timestamps : (T,) float64
         Seconds.
@@ -219,6 +235,8 @@ class LandmarkTrack:
         Image size in pixels.
     seconds : float
         Wall time spent (decode + inference).
+    tongue_out : (T,) float32
+        The landmark network's tongue-out score in [0, 1]; NaN where there is no face.
     """
 
     landmarks: NDArray[np.float32]
@@ -229,7 +247,12 @@ class LandmarkTrack:
     width: int
     height: int
     seconds: float = 0.0
+    tongue_out: NDArray[np.float32] | None = None
     extras: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.tongue_out is None:
+            self.tongue_out = np.full(len(self.landmarks), np.nan, np.float32)
 
     @property
     def found(self) -> NDArray[np.bool_]:
@@ -238,7 +261,7 @@ class LandmarkTrack:
     def arrays(self) -> dict[str, NDArray]:
         """The npz layout of ``facemorph landmarks``."""
         return {"landmarks": self.landmarks, "presence": self.presence, "timestamps": self.timestamps,
-                "rois": self.rois, "detected": self.detected,
+                "rois": self.rois, "detected": self.detected, "tongue_out": self.tongue_out,
                 "width": np.int64(self.width), "height": np.int64(self.height)}
 
 
@@ -277,4 +300,5 @@ def track_landmarks(frames: FrameSource | Iterable[Frame], tracker: FaceTracker 
         rois=np.stack([r.roi for r in rows]) if t else np.zeros((0, 4)),
         detected=np.array([r.detected for r in rows], bool),
         width=width, height=height, seconds=seconds,
+        tongue_out=np.array([r.tongue_out for r in rows], np.float32),
     )
