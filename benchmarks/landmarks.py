@@ -1,12 +1,17 @@
 #!/usr/bin/env python3
-"""Landmark-stage throughput and agreement: facemorph (onnxruntime) vs MediaPipe 0.10.14 FaceMesh.
+"""The eyes and the landmark stage: facemorph against MediaPipe FaceLandmarker, on the same frames.
 
-Both engines run on the same pre-decoded frames of each clip in ../shared/data/videos, in one run.
-MediaPipe (the seed paper's engine) needs its own OpenCV distribution, so it runs in a separate venv
-that this script creates once at benchmarks/.venv-mediapipe (pip install mediapipe==0.10.14).
+Per clip (the shared clips and the demo's synthetic clip), in one run on the same pre-decoded frames:
 
-Reports frames/s for each engine and their ratio, and the agreement with MediaPipe: the normalised
-mean error (mean 2D landmark distance / distance between landmarks 33 and 263), median over frames.
+- references, in MediaPipe 0.10.14's own venv (benchmarks/.cache/venv-mediapipe, made once): FaceLandmarker
+  (tasks API, VIDEO mode, blendshapes on) and legacy FaceMesh with ``refine_landmarks=True``;
+- facemorph's landmark stage (FaceLandmarker's networks on onnxruntime or OpenVINO, with the ARKit
+  scores) and the 468-point network it replaced (``facemorph models --legacy``).
+
+Figures against FaceLandmarker: eye-aperture correlation r (lid gap / eye width, per eye, the lower
+of the two reported), blink depth (min / median aperture; FaceLandmarker's own beside it), iris-centre
+error (% of the inter-ocular distance), eyeBlink score correlation (the lower eye), mesh NME (%), and
+the landmark stage's frames/s. On the demo clip the known blink weight is a second reference.
 
 Usage: python benchmarks/landmarks.py [--max-frames N]
 """
@@ -23,12 +28,26 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import ROOT, max_frames_args, shared_or_skip, table, write_results
+from benchmarks.common import (
+    ROOT,
+    demo_clip,
+    face_landmarker_task,
+    max_frames_args,
+    shared_clips,
+    shared_data,
+    table,
+    write_results,
+)
+from facemorph import metrics
 from facemorph.landmarks import FaceTracker
+from facemorph.landmarks.arkit import ARKIT_NAMES, ArkitScorer
+from facemorph.landmarks.networks import resolve_backend
 from facemorph.sources import open_source
 
-MP_VENV = ROOT / "benchmarks" / ".venv-mediapipe"
+MP_VENV = ROOT / "benchmarks" / ".cache" / "venv-mediapipe"
 MP_VERSION = "mediapipe==0.10.14"
+CACHE = ROOT / "benchmarks" / ".cache"
+BLINKS = [ARKIT_NAMES.index("eyeBlinkLeft"), ARKIT_NAMES.index("eyeBlinkRight")]
 
 
 def mediapipe_python() -> Path:
@@ -39,57 +58,88 @@ def mediapipe_python() -> Path:
     return py
 
 
-def run_facemorph(frames: np.ndarray, threads: int) -> tuple[np.ndarray, float]:
-    tracker = FaceTracker(threads=threads, flush_denormals=True)  # as the capture runs it
-    tracker(frames[0])  # session warm-up, not timed
+def run_mediapipe(engine: str, source: Path) -> dict[str, np.ndarray]:
+    """One MediaPipe engine on a clip or a frames .npy (benchmarks/_mediapipe_worker.py)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "mp.npz"
+        worker = ROOT / "benchmarks" / "_mediapipe_worker.py"
+        cmd = [str(mediapipe_python()), str(worker), engine, str(source), str(out)]
+        if engine == "landmarker":
+            cmd.append(str(face_landmarker_task(CACHE)))
+        subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+        d = np.load(out)
+        return {k: d[k] for k in d.files}
+
+
+def run_facemorph(frames: np.ndarray, landmark_model: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """The landmark stage as the capture runs it: (T, 478, 3) landmarks, (T, 52) ARKit scores (NaN for
+    the legacy network), seconds."""
+    tracker = FaceTracker(flush_denormals=True, landmark_model=landmark_model)
+    scorer = ArkitScorer(flush_denormals=True) if landmark_model == "face_landmarks_detector" else None
+    tracker(frames[0])  # warm-up, not timed
     tracker.reset()
-    out = np.empty((len(frames), 468, 3), np.float32)
+    lm = np.empty((len(frames), 478, 3), np.float32)
+    arkit = np.full((len(frames), 52), np.nan, np.float32)
     t0 = time.perf_counter()
     for i, image in enumerate(frames):
-        out[i] = tracker(image).landmarks
-    return out, time.perf_counter() - t0
+        lm[i] = tracker(image).landmarks
+        if scorer is not None:
+            arkit[i] = scorer(lm[i])
+    return lm, arkit, time.perf_counter() - t0
 
 
-def nme(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-frame normalised mean error of a against the reference b (NaN where either has no face)."""
-    iod = np.linalg.norm(b[:, 33, :2] - b[:, 263, :2], axis=1)
-    return np.linalg.norm(a[:, :, :2] - b[:, :, :2], axis=2).mean(axis=1) / iod
+def eye_figures(lm: np.ndarray, arkit: np.ndarray, ref: dict[str, np.ndarray]) -> dict:
+    """The figures of one engine against the FaceLandmarker reference."""
+    ap, ap_ref = metrics.eye_aperture(lm), metrics.eye_aperture(ref["landmarks"])
+    r = [metrics.pearson_r(ap[:, e], ap_ref[:, e]) for e in range(2)]
+    depth, depth_ref = metrics.blink_depth(ap), metrics.blink_depth(ap_ref)
+    row = {"aperture r": round(min(r), 3), "blink depth": f"{depth.max():.2f} (FL {depth_ref.max():.2f})",
+           "depth gap": round(float(np.max(np.abs(depth - depth_ref))), 3),
+           "mesh NME %": round(100 * float(np.nanmedian(metrics.landmark_nme(lm, ref["landmarks"]))), 2)}
+    if np.isfinite(lm[:, 468:]).any():
+        row["iris err % IOD"] = round(100 * float(np.nanmedian(metrics.iris_centre_error(lm, ref["landmarks"]))), 2)
+    if np.isfinite(arkit).any():
+        row["eyeBlink r"] = round(min(metrics.pearson_r(arkit[:, j], ref["arkit"][:, j]) for j in BLINKS), 3)
+    return row
 
 
 def main(argv=None) -> int:
     args = max_frames_args(__doc__, argv)
-    data = shared_or_skip()
+    data = shared_data()
+    clips = shared_clips(data)
     if data is None:
-        return 0
-    py = mediapipe_python()
+        print("../shared/data is absent (set FACEMORPH_SHARED): only the demo clip is measured")
+    clips.append(demo_clip(CACHE))
+    backend = resolve_backend()
     rows = []
-    for clip in sorted((data / "videos").glob("*.mp4")):
+    for clip in clips:
         frames = np.stack([f.image for f in open_source(clip, max_frames=args.max_frames)])
-        with tempfile.TemporaryDirectory() as tmp:
-            np.save(Path(tmp) / "frames.npy", frames)
-            subprocess.run([str(py), str(ROOT / "benchmarks" / "_mediapipe_worker.py"),
-                            str(Path(tmp) / "frames.npy"), str(Path(tmp) / "mp.npz")], check=True,
-                           stderr=subprocess.DEVNULL)
-            mp_out = np.load(Path(tmp) / "mp.npz")
-            mp_lm, mp_s = mp_out["landmarks"], float(mp_out["seconds"])
         t = len(frames)
-        mp_fps = t / mp_s
-        for threads in (1, 2):
-            lm, s = run_facemorph(frames, threads)
-            err = nme(lm, mp_lm)
-            ok = np.isfinite(err)
-            row = {"clip": clip.name, "frames": t, "size": f"{frames.shape[2]}x{frames.shape[1]}",
-                   "facemorph threads": threads, "facemorph fps": round(t / s, 1),
-                   "mediapipe fps": round(mp_fps, 1), "ratio": round((t / s) / mp_fps, 2),
-                   "NME median %": round(100 * float(np.median(err[ok])), 2) if ok.any() else "n/a",
-                   "NME p95 %": round(100 * float(np.quantile(err[ok], 0.95)), 2) if ok.any() else "n/a",
-                   "faces fm/mp": f"{int(np.isfinite(lm[:, 0, 0]).sum())}/{int(np.isfinite(mp_lm[:, 0, 0]).sum())}"}
+        with tempfile.TemporaryDirectory() as tmp:
+            npy = Path(tmp) / "frames.npy"
+            np.save(npy, frames)
+            ref = run_mediapipe("landmarker", npy)
+            refined = run_mediapipe("refined", npy)
+        engines = {"facemorph (FaceLandmarker nets)": run_facemorph(frames, "face_landmarks_detector"),
+                   "facemorph before (468 net)": run_facemorph(frames, "face_landmark_v1"),
+                   "MediaPipe FaceMesh refined": (refined["landmarks"], refined["arkit"], float(refined["seconds"])),
+                   "MediaPipe FaceLandmarker": (ref["landmarks"], ref["arkit"], float(ref["seconds"]))}
+        truth = None
+        if clip.name == "demo_clip.mp4":
+            truth = np.load(CACHE / "demo_truth.npz")["weights"][:t, 3]
+        for name, (lm, arkit, seconds) in engines.items():
+            row = {"clip": clip.stem[:22], "frames": t, "engine": name, "fps": round(t / seconds, 1)}
+            if name != "MediaPipe FaceLandmarker":
+                row.update(eye_figures(lm, arkit, ref))
+            if truth is not None:
+                ap = metrics.eye_aperture(lm)
+                row["r with true blink"] = round(-min(metrics.pearson_r(ap[:, e], truth) for e in range(2)), 3)
             rows.append(row)
-    cols = ["clip", "frames", "size", "facemorph threads", "facemorph fps", "mediapipe fps", "ratio",
-            "NME median %", "NME p95 %", "faces fm/mp"]
+    cols = ["clip", "frames", "engine", "fps", "aperture r", "blink depth", "depth gap", "iris err % IOD",
+            "eyeBlink r", "mesh NME %", "r with true blink"]
+    print(f"facemorph backend: {backend}")
     print(table(rows, cols))
-    path = write_results("landmarks", {"rows": rows})
-    print(f"\nwrote {path}")
+    print(f"\nwrote {write_results('landmarks', {'rows': rows, 'backend': backend})}")
     return 0
 
 

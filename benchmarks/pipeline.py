@@ -1,19 +1,26 @@
 #!/usr/bin/env python3
-"""Whole-pipeline throughput: landmarks, geometry, filtering, fit and generation, on the shared clips.
+"""Whole-pipeline throughput against three MediaPipe runs, end to end with decode, in one run.
 
-In one run, per clip: facemorph's full capture with decode excluded (pre-decoded frames) and included
-(from the file), ``--live`` on the file (real-time playback: frames dropped), and MediaPipe 0.10.14's
-legacy FaceMesh on the same pre-decoded frames, landmarks only (the seed paper's engine; its own venv,
-see benchmarks/landmarks.py). The paper reports ~20 frames/s on 8 cores for its pipeline.
+Per clip (the shared clips and the demo clip):
 
-Usage: python benchmarks/pipeline.py [--max-frames N]
+- facemorph's full capture from the file (decode, landmarks, ARKit scores, geometry, filter, gaze,
+  fit and generation, the final refinement and refit; start-up included), and the same on
+  pre-decoded frames; ``--live`` on the file (real-time playback: frames dropped);
+- MediaPipe 0.10.14 from the same file, each decoding it with OpenCV (its own venv, see
+  benchmarks/landmarks.py): legacy FaceMesh, FaceMesh with ``refine_landmarks=True``, and the tasks
+  FaceLandmarker in VIDEO mode with blendshapes and matrices on.
+
+The goals (the eyes issue): >= 1.0x FaceMesh refined and >= 2.0x FaceLandmarker. Also reported: how
+well the personalised model captured the blinks, as the best single shape's correlation with the blink
+(FaceLandmarker's mean eyeBlink score on real clips, the known blink weight on the demo).
+
+Usage: python benchmarks/pipeline.py [--max-frames N] [--repeat R]
 """
 
 from __future__ import annotations
 
-import subprocess
+import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,48 +28,77 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import ROOT, max_frames_args, shared_or_skip, table, write_results
-from benchmarks.landmarks import mediapipe_python
+from benchmarks.common import demo_clip, shared_clips, shared_data, table, write_results
+from benchmarks.landmarks import BLINKS, CACHE, run_mediapipe
+from facemorph import metrics
 from facemorph.capture import capture
+from facemorph.landmarks.networks import resolve_backend
 from facemorph.sources import Frame, FrameSource, open_source
 
 PAPER_FPS = 20.0
 
 
+def best_shape_r(weights: np.ndarray, signal: np.ndarray) -> float:
+    """The largest correlation of any single shape's weight with ``signal`` (T,)."""
+    rs = [metrics.pearson_r(weights[:, k], signal) for k in range(weights.shape[1])]
+    rs = [r for r in rs if np.isfinite(r)]
+    return max(rs) if rs else float("nan")
+
+
 def main(argv=None) -> int:
-    args = max_frames_args(__doc__, argv)
-    data = shared_or_skip()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--repeat", type=int, default=1, help="runs per engine; the best is kept")
+    args = parser.parse_args(argv)
+    data = shared_data()
     if data is None:
-        return 0
-    py = mediapipe_python()
+        print("../shared/data is absent (set FACEMORPH_SHARED): only the demo clip is measured")
+    clips = [*shared_clips(data), demo_clip(CACHE)]
+    backend = resolve_backend()
     rows = []
-    for clip in sorted((data / "videos").glob("*.mp4")):
-        decoded = [f for f in open_source(clip, max_frames=args.max_frames)]
+    for clip in clips:
+        decoded = list(open_source(clip, max_frames=args.max_frames))
         t = len(decoded)
-        src = FrameSource(clip.name, 30.0, t, False, iter([Frame(f.image, f.timestamp, f.index) for f in decoded]))
-        t0 = time.perf_counter()
-        s_mem = capture(src, None)
-        fps_mem = t / (time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        capture(clip, None, max_frames=args.max_frames)
-        fps_file = t / (time.perf_counter() - t0)
+        best = {}
+        session = None
+        for _ in range(args.repeat):
+            src = FrameSource(clip.name, 30.0, t, False, iter([Frame(f.image, f.timestamp, f.index) for f in decoded]))
+            t0 = time.perf_counter()
+            s_mem = capture(src, None)
+            best["mem"] = max(best.get("mem", 0.0), t / (time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            session = capture(clip, None, max_frames=args.max_frames)
+            best["file"] = max(best.get("file", 0.0), t / (time.perf_counter() - t0))
+            for engine in ("facemesh", "refined", "landmarker"):
+                ref = run_mediapipe(engine, clip)
+                best[engine] = max(best.get(engine, 0.0), len(ref["landmarks"]) / float(ref["seconds"]))
+                if engine == "landmarker":
+                    fl = ref
         live = capture(clip, None, live=True, max_frames=args.max_frames)
-        with tempfile.TemporaryDirectory() as tmp:
-            np.save(Path(tmp) / "frames.npy", np.stack([f.image for f in decoded]))
-            subprocess.run([str(py), str(ROOT / "benchmarks" / "_mediapipe_worker.py"), str(Path(tmp) / "frames.npy"),
-                            str(Path(tmp) / "mp.npz")], check=True, stderr=subprocess.DEVNULL)
-            mp_fps = t / float(np.load(Path(tmp) / "mp.npz")["seconds"])
         stages = s_mem.provenance["stats"]["fps_by_stage"]
-        rows.append({"clip": clip.name, "frames": t, "shapes": s_mem.model.n_shapes,
-                     "facemorph fps (decoded)": round(fps_mem, 1), "facemorph fps (with decode)": round(fps_file, 1),
-                     "mediapipe landmarks-only fps": round(mp_fps, 1), "ratio": round(fps_mem / mp_fps, 2),
-                     "live dropped": live.provenance["stats"]["dropped"],
-                     "stage fps L/G/F": f"{stages['landmarks']}/{stages['geometry']}/{stages['fit']}"})
-    cols = ["clip", "frames", "shapes", "facemorph fps (decoded)", "facemorph fps (with decode)",
-            "mediapipe landmarks-only fps", "ratio", "live dropped", "stage fps L/G/F"]
+        if clip.name == "demo_clip.mp4":
+            blink = np.load(CACHE / "demo_truth.npz")["weights"][:t, 3]
+        else:
+            blink = np.nanmean(fl["arkit"][:t, BLINKS], axis=1)
+        rows.append({
+            "clip": clip.stem[:22], "frames": t, "shapes": session.model.n_shapes,
+            "facemorph fps (decoded)": round(best["mem"], 1), "facemorph fps (with decode)": round(best["file"], 1),
+            "FaceMesh fps": round(best["facemesh"], 1), "refined fps": round(best["refined"], 1),
+            "FaceLandmarker fps": round(best["landmarker"], 1),
+            "x FaceMesh": round(best["file"] / best["facemesh"], 2),
+            "x refined": round(best["file"] / best["refined"], 2),
+            "x FaceLandmarker": round(best["file"] / best["landmarker"], 2),
+            "live dropped": live.provenance["stats"]["dropped"],
+            "stage fps L/A/G/F": f"{stages['landmarks']}/{stages['arkit']}/{stages['geometry']}/{stages['fit']}",
+            "blink shape r": round(best_shape_r(session.weights, blink), 3),
+        })
+    cols = ["clip", "frames", "shapes", "facemorph fps (decoded)", "facemorph fps (with decode)", "FaceMesh fps",
+            "refined fps", "FaceLandmarker fps", "x FaceMesh", "x refined", "x FaceLandmarker", "live dropped",
+            "stage fps L/A/G/F", "blink shape r"]
+    print(f"facemorph backend: {backend}")
     print(table(rows, cols))
     print(f"\nthe paper: ~{PAPER_FPS:g} frames/s on 8 cores")
-    print(f"wrote {write_results('pipeline', {'rows': rows, 'paper_fps': PAPER_FPS})}")
+    print(f"wrote {write_results('pipeline', {'rows': rows, 'paper_fps': PAPER_FPS, 'backend': backend})}")
     return 0
 
 

@@ -35,13 +35,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from . import __version__
 from .blendshapes.generation import AutoGenerator, GenerationSettings, initial_model
 from .blendshapes.model import BlendshapeModel
 from .blendshapes.neutral import estimate_neutral
 from .canonical import NUM_VERTICES, load_canonical_face
-from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, OneEuroFilter
+from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, IRIS_BETA, OneEuroFilter
 from .gaze import EyeModel, calibrate_eyes, gaze_angles
 from .geometry import DEFAULT_VERTICAL_FOV_DEG, NUM_WITH_IRIS, FaceGeometry
 from .landmark_stage import LandmarkPacket, LandmarkStage
@@ -116,6 +117,10 @@ class CaptureStats:
     dropped: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     wall: float = 0.0
+    #: seconds from the start to the first frame out of the landmark stage (the networks' loading),
+    #: and in the end of the take (the final refinement and refit)
+    startup: float = 0.0
+    finish: float = 0.0
 
     def fps_by_stage(self) -> dict[str, float]:
         return {k: round(self.frames / v, 1) if v > 0 else None for k, v in self.seconds.items()}
@@ -132,9 +137,10 @@ class Capture:
         self.settings = settings
         self.input_name = input_name
         self.stage: LandmarkStage | None = None
+        self.scorer = None  # the ARKit network, when the stage does not score (see make_stage)
         self.filter = OneEuroFilter(settings.min_cutoff, settings.beta, enabled=settings.filter)
         # the iris has a filter of its own: a landmarks file without iris points leaves it NaN
-        self.iris_filter = OneEuroFilter(settings.min_cutoff, settings.beta, enabled=settings.filter)
+        self.iris_filter = OneEuroFilter(settings.min_cutoff, IRIS_BETA, enabled=settings.filter)
         self.stats = CaptureStats()
         self.geometry: FaceGeometry | None = None
         self.generator: AutoGenerator | None = None
@@ -168,9 +174,10 @@ class Capture:
     # --- set-up -----------------------------------------------------------------------------------
 
     def make_stage(self) -> LandmarkStage:
-        """The landmark stage; its networks are made on its own thread (denormals flushed there)."""
+        """The landmark stage; its networks are made on its own thread (denormals flushed there). The
+        ARKit network runs on this (the consumer's) thread instead: the landmark network is the
+        longest stage, and the consumer has time to spare (measured: 7.1 -> 6.2 ms a frame)."""
         from .landmarks import FaceTracker
-        from .landmarks.arkit import ArkitScorer
 
         st = self.settings
 
@@ -178,10 +185,11 @@ class Capture:
             return FaceTracker(orientation=st.orientation, threads=st.threads, flush_denormals=True,
                                backend=st.backend)
 
-        def scorer():
-            return ArkitScorer(threads=1, flush_denormals=True, backend=st.backend)
+        if st.arkit:
+            from .landmarks.arkit import ArkitScorer
 
-        self.stage = LandmarkStage(tracker, scorer if st.arkit else None)
+            self.scorer = ArkitScorer(threads=1, backend=st.backend)
+        self.stage = LandmarkStage(tracker)
         return self.stage
 
     def _resume(self, s: Session) -> None:
@@ -254,11 +262,16 @@ class Capture:
         else:
             row = self._fit(metric, iris, geom.pose[0], t)
         self._rows.set("tongue_out", row, item.tongue_out)
+        t2 = time.perf_counter()
+        if item.arkit is None and self.scorer is not None:
+            item.arkit = self.scorer(item.landmarks)
+        t3 = time.perf_counter()
+        st.seconds["arkit"] += t3 - t2
         if item.arkit is not None:
             self._rows.set("arkit", row, item.arkit)
         if self.generator is None and self._calibration_ready():
             self._calibrate()
-        st.seconds["fit"] += time.perf_counter() - t1
+        st.seconds["fit"] += (t2 - t1) + (time.perf_counter() - t3)
 
     def _covered(self, texture: float) -> bool:
         """The mouth looks covered (facemorph.occlusion); False when unknown (NaN)."""
@@ -377,11 +390,13 @@ class Capture:
         if self.settings.refit and self._store is not None and self._store.count:
             solver = self.generator.solver
             solver.reset()
-            rows = iter(self._metric_rows)
+            rows = np.asarray(self._metric_rows)
+            done = 0
             for block in self._store.blocks():
-                for m in block:
-                    row = next(rows)
-                    self._rows.set_fit(row, solver.fit(m.astype(np.float64)), self._rows.get("pose", row))
+                fit = solver.fit_many(block.astype(np.float64))  # vectorised, warm-started frame to frame
+                for j, row in enumerate(rows[done : done + len(block)]):
+                    self._rows.set_fit(int(row), fit.row(j), self._rows.get("pose", int(row)))
+                done += len(block)
 
     def session(self) -> Session:
         """The session as it stands (used for autosaves and at the end)."""
@@ -507,6 +522,9 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     t_start = time.perf_counter()
     last_save = time.monotonic()
     worker.start()
+    # one BLAS thread: the products here are small, and spinning BLAS threads take the cores from the
+    # networks (measured: 8.1 -> 7.1 ms a frame)
+    blas = threadpool_limits(1, user_api="blas")
     try:
         while True:
             item = q.get()
@@ -514,10 +532,13 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
                 break
             if isinstance(item, BaseException):
                 raise item
+            if not cap.stats.frames:
+                cap.stats.startup = time.perf_counter() - t_start
             cap.process(item)
             if streamer is not None and cap.generator is not None and cap._rows.last("found"):
                 names = cap.generator.model.names
-                streamer.send(names, cap._rows.last("weights")[: len(names)], cap._rows.last("pose"))
+                streamer.send(names, cap._rows.last("weights")[: len(names)], cap._rows.last("pose"),
+                              cap._rows.last("gaze"), cap.eyes.centres if cap.eyes is not None else None)
             if on_frame is not None:
                 on_frame(cap, item)
             if output is not None and time.monotonic() - last_save > settings.autosave_s:
@@ -535,6 +556,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
                 pass
         cap.stats.wall = time.perf_counter() - t_start
         cap.stats.dropped = stage.dropped
+        blas.restore_original_limits()
     if streamer is not None:
         streamer.close()
     session = _end_take(cap, output, stop, streamed=streamer.sent if streamer is not None else 0)
@@ -553,10 +575,15 @@ def _with_overrides(settings: CaptureSettings | None, overrides: dict[str, Any])
 
 def _end_take(cap: Capture, output: str | Path | None, stop: threading.Event, **stats: Any) -> Session:
     """Refine and refit, build the session with its run statistics, close, and save it."""
+    t0 = time.perf_counter()
     cap.finish()
+    st = cap.stats
+    st.finish = time.perf_counter() - t0
+    st.wall += st.finish
     session = cap.session()
-    session.provenance["stats"] = {"fps": round(cap.stats.frames / cap.stats.wall, 1) if cap.stats.wall else None,
-                                   "fps_by_stage": cap.stats.fps_by_stage(), "dropped": cap.stats.dropped,
+    session.provenance["stats"] = {"fps": round(st.frames / st.wall, 1) if st.wall else None,
+                                   "fps_by_stage": st.fps_by_stage(), "dropped": st.dropped,
+                                   "startup_s": round(st.startup, 3), "finish_s": round(st.finish, 3),
                                    "interrupted": stop.is_set(), "covered_frames": cap.covered_frames, **stats}
     cap.close()
     if output is not None:

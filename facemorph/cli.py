@@ -76,7 +76,7 @@ def run_landmarks(input_spec: str, output: Path, preview: Path | None, args: arg
     from .canonical import load_canonical_face
     from .files import save_npz
     from .landmarks import track_landmarks
-    from .preview import VideoWriter, draw_landmarks, mesh_edges
+    from .preview import VideoWriter, draw_eyes, draw_landmarks, mesh_edges
     from .sources import open_source
 
     source = open_source(input_spec, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames)
@@ -91,7 +91,7 @@ def run_landmarks(input_spec: str, output: Path, preview: Path | None, args: arg
             if not writer:
                 h, w = frame.image.shape[:2]
                 writer.append(VideoWriter(preview, source.fps, (w, h)))
-            writer[0].write(draw_landmarks(frame.image, result.landmarks, edges))
+            writer[0].write(draw_eyes(draw_landmarks(frame.image, result.landmarks, edges), result.landmarks))
 
     try:
         track = track_landmarks(source, tracker, on_frame=on_frame)
@@ -339,7 +339,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             times = session.timestamps
             if args.fps:
                 times = np.arange(session.n_frames) / float(args.fps)
-            write_glb(out, model, session.weights, times, session.pose, "STEP" if args.step else "LINEAR")
+            write_glb(out, model, session.weights, times, session.pose, "STEP" if args.step else "LINEAR",
+                      session.gaze, session.eye_centres)
         written = [out]
     elif fmt in ("csv", "livelink"):
         if session is None:

@@ -221,25 +221,47 @@ def make_demo_clip(image: NDArray[np.uint8] | None = None, fps: float = DEMO_FPS
         out = cv2.remap(image, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         out = _turn_eyes(out, geom.project(iris_t[i], pose)[:, :2], geom.project(g0.iris[0], pose)[:, :2],
                          [target[c] for c in contours])
-        fills = []
         if weights[i, 0] > 0.05:  # an open mouth shows its dark interior
-            fills.append((inner, np.array([40, 18, 20], np.float32), min(1.0, 3 * weights[i, 0]), target))
-        if weights[i, 3] > 0.05:  # closing lids cover the open eye with skin, the lashes at the lid
+            out = _cover(out, target[inner], np.array([40, 18, 20], np.float32), min(1.0, 3 * weights[i, 0]))
+        if weights[i, 3] > 0.05:  # closing lids: the lid's own skin slides down over the eye
             alpha = float(np.clip(1.6 * weights[i, 3], 0, 1))
-            fills += [(eye, lid, alpha, opened) for eye, lid in zip(contours, lids, strict=True)]
-        for ring, colour, alpha, where in fills:
-            poly = np.round((where[ring] - 0.5) * 4).astype(np.int32)
-            mask = np.zeros((h, w), np.uint8)
-            cv2.fillPoly(mask, [poly], 255, cv2.LINE_AA, shift=2)
-            a = cv2.GaussianBlur(mask, (5, 5), 0)[..., None].astype(np.float32) / 255.0 * alpha
-            out = (out * (1 - a) + colour * a).astype(np.uint8)
+            for side, eye, lid in zip(EYES, contours, lids, strict=True):
+                ring = opened[eye]
+                lower = opened[regions[f"{side}_eye_lower_lid"]]
+                upper = opened[regions[f"{side}_eye_upper_lid"]]
+                height = float(np.median(lower[:, 1]) - np.median(upper[:, 1]))
+                skin = _shifted(out, ring, 1.15 * height)
+                out = _cover(out, ring, skin, alpha)
+                out = _cover(out, ring, lid, 0.25 * alpha)  # evens the copied skin's shading a little
         if weights[i, 3] > 0.3:  # the lashes where the lids meet
-            lash = tuple(float(c) for c in np.array([45, 30, 28]) * min(1.0, 1.6 * weights[i, 3]))
-            for side in ("left", "right"):
-                lid_line = np.round((target[regions[f"{side}_eye_upper_lid"]] - 0.5) * 4).astype(np.int32)
-                cv2.polylines(out, [lid_line], False, lash, 2, cv2.LINE_AA, shift=2)
+            lash = tuple(float(c) for c in np.array([30, 20, 18]) * min(1.0, 1.6 * weights[i, 3]))
+            for side in EYES:
+                lid_line = np.round((target[regions[f"{side}_eye_upper_lid"]] + [0.0, 1.0] - 0.5) * 4).astype(np.int32)
+                cv2.polylines(out, [lid_line], False, lash, 3, cv2.LINE_AA, shift=2)
         frames[i] = out
     return DemoClip(frames, weights, names, fps, gaze)
+
+
+def _cover(image: NDArray[np.uint8], ring: NDArray[np.float64], fill, alpha: float) -> NDArray[np.uint8]:
+    """Blend ``fill`` (an RGB colour, or an image of the same size) over the polygon ``ring`` (c, 2) px,
+    with a soft edge a pixel wider than the ring (so no rim of the open eye or mouth shows)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [np.round((ring - 0.5) * 4).astype(np.int32)], 255, cv2.LINE_AA, shift=2)
+    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    a = cv2.GaussianBlur(mask, (5, 5), 0)[..., None].astype(np.float32) / 255.0 * alpha
+    return (image * (1 - a) + np.asarray(fill, np.float32) * a).astype(np.uint8)
+
+
+def _shifted(image: NDArray[np.uint8], ring: NDArray[np.float64], up_px: float) -> NDArray[np.uint8]:
+    """The image moved down by ``up_px`` around the polygon ``ring``: what lies above it, brought over it
+    (the lid skin above an eye, for a closed lid)."""
+    import cv2
+
+    m = np.float32([[1, 0, 0], [0, 1, up_px]])
+    return cv2.warpAffine(image, m, (image.shape[1], image.shape[0]), borderMode=cv2.BORDER_REFLECT)
 
 
 def _turn_eyes(image: NDArray[np.uint8], iris_px: NDArray[np.float64], rest_px: NDArray[np.float64],
@@ -336,10 +358,10 @@ def run_demo(out: Path, on_progress=None) -> dict:
     clip_path = write_clip(out / "clip.mp4", clip)
     settings = CaptureSettings(keep_landmarks=True)
     session = capture(clip_path, out / "session.npz", settings, on_frame=on_progress)
-    from .export import write_glb
+    from .export import write_session_glb
 
     wrote = [clip_path, out / "session.npz", plot_error(session, out / "error.png", settings.threshold_mm),
-             write_glb(out / "demo.glb", session.model, session.weights, session.timestamps, session.pose)]
+             write_session_glb(out / "demo.glb", session)]
     renderer = MeshRenderer()
     model = session.model
     frames = {"neutral": int(session.neutral_frames[0]) if len(session.neutral_frames) else 0}

@@ -109,8 +109,17 @@ def gaze_angles(iris: NDArray[np.floating], eyes: EyeModel) -> NDArray[np.float6
     scale = np.where(norm > 1.0, 1.0 / np.maximum(norm, 1e-12), 1.0)
     gx, gy = dx * scale, dy * scale
     gz = np.sqrt(np.maximum(1.0 - gx**2 - gy**2, 0.0))
-    out = np.stack([np.arctan2(gx, gz), -np.arcsin(np.clip(gy, -1.0, 1.0))], axis=-1)
+    out = direction_angles(np.stack([gx, gy, gz], axis=-1))
     return out[0] if single else out
+
+
+def direction_angles(direction: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(..., 2) (yaw, pitch) in radians of unit gaze directions (..., 3) in the face frame: the
+    inverse of ``gaze_rotation(yaw, pitch) @ (0, 0, 1)``."""
+    g = np.asarray(direction, np.float64)
+    if g.shape[-1:] != (3,):
+        raise ValueError(f"direction: expected (..., 3) unit vectors, got {g.shape}")
+    return np.stack([np.arctan2(g[..., 0], g[..., 2]), -np.arcsin(np.clip(g[..., 1], -1.0, 1.0))], axis=-1)
 
 
 def gaze_rotation(yaw: NDArray[np.floating], pitch: NDArray[np.floating]) -> NDArray[np.float64]:

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .canonical import NUM_VERTICES, load_canonical_face
-from .procrustes import weighted_similarity
+from .procrustes import robust_similarity_one, weighted_similarity
 from .validation import check_range, check_vertices
 
 #: Landmarks with the 10 iris points after the 468 mesh points.
@@ -113,6 +113,8 @@ class FaceGeometry:
             raise ValueError(f"rigid_weights: expected ({NUM_VERTICES},) non-negative, not all zero, got {w.shape}")
         self.rigid_weights = w
         self._rigid = np.flatnonzero(w > 0)
+        self._ref_rigid = np.ascontiguousarray(self.reference[self._rigid])
+        self._w_rigid = np.ascontiguousarray(w[self._rigid])
 
     def rays(self, landmarks: NDArray[np.floating]) -> NDArray[np.float64]:
         """Ray points ``q`` (T, 468, 3): the lifted landmarks at unit face depth."""
@@ -181,21 +183,9 @@ class FaceGeometry:
         return s, rot, t
 
     def _fit_one(self, q: NDArray[np.float64], robust: bool):
-        idx = self._rigid
-        ref = self.reference[idx]
-        qi = q[idx]
-        w0 = self.rigid_weights[idx]
-        w = w0
-        rounds = ROBUST_ITERATIONS if robust else 1
-        for it in range(rounds):
-            s, rot, t = weighted_similarity(ref, qi, w)
-            if it == rounds - 1:
-                break
-            r = np.sqrt(((qi - (s * ref @ rot.T + t)) ** 2).sum(axis=1)) / s
-            w_new = w0 * (1.0 - np.minimum(r / ROBUST_CUTOFF_CM, 1.0) ** 2) ** 2
-            if np.abs(w_new - w).max() < ROBUST_SETTLED:
-                break
-            w = w_new
+        # the live path, compiled (procrustes.robust_similarity_one): the same fits as _fit_many
+        s, rot, t = robust_similarity_one(self._ref_rigid, np.ascontiguousarray(q[self._rigid]), self._w_rigid,
+                                          ROBUST_CUTOFF_CM, ROBUST_ITERATIONS if robust else 1, ROBUST_SETTLED)
         return s, rot, t
 
     def project(self, metric: NDArray[np.floating], pose: NDArray[np.floating]) -> NDArray[np.float64]:

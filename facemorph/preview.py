@@ -33,6 +33,37 @@ def draw_landmarks(image: NDArray[np.uint8], landmarks: NDArray[np.floating],
     return out
 
 
+def draw_eyes(image: NDArray[np.uint8], landmarks: NDArray[np.floating], gaze: NDArray[np.floating] | None = None,
+              colour=(255, 200, 0)) -> NDArray[np.uint8]:
+    """Draw each iris (its circle, from the 478 landmarks' iris points, in place) and, with ``gaze``
+    (2, 2) yaw and pitch in radians (facemorph.gaze), an arrow of the gaze: the face-frame direction
+    laid on the image along the eye line (263 - 33) and its perpendicular, one eye width long."""
+    import cv2
+
+    from .gaze import EYES, IRIS_ROWS, gaze_rotation
+
+    lm = np.asarray(landmarks, np.float64)
+    if lm.shape[0] < 478 or not np.isfinite(lm[468:, :2]).all():
+        return image
+    ex = lm[263, :2] - lm[33, :2]
+    length = float(np.linalg.norm(ex))
+    if length <= 0:
+        return image
+    ex /= length
+    up = np.array([ex[1], -ex[0]])  # the face's +y on the image (image y grows downward)
+    for e, side in enumerate(EYES):
+        pts = lm[468:][IRIS_ROWS[side], :2]
+        c = pts[0]
+        r = float(np.linalg.norm(pts[1:] - c, axis=1).mean())
+        cv2.circle(image, tuple(np.round((c - 0.5) * 16).astype(int)), round(r * 16), colour, 1, cv2.LINE_AA, 4)
+        if gaze is not None and np.isfinite(gaze[e]).all():
+            d = gaze_rotation(gaze[e, 0], gaze[e, 1])[:, 2]
+            tip = c + 0.45 * length * (d[0] * ex + d[1] * up)
+            cv2.arrowedLine(image, tuple(np.round((c - 0.5) * 16).astype(int)),
+                            tuple(np.round((tip - 0.5) * 16).astype(int)), colour, 1, cv2.LINE_AA, 4, 0.25)
+    return image
+
+
 class VideoWriter:
     """An mp4 writer for RGB frames (OpenCV's mp4v codec, which every build has)."""
 

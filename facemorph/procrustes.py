@@ -1,7 +1,9 @@
-"""Weighted similarity and rigid alignment (Umeyama / Kabsch), vectorised over frames."""
+"""Weighted similarity and rigid alignment (Umeyama / Kabsch), vectorised over frames, and a compiled
+robust single-frame fit for the live path."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -85,3 +87,60 @@ def apply_similarity(points: NDArray[np.floating], s, rot, t) -> NDArray[np.floa
     if np.ndim(rot) == 2:
         return s * points @ rot.T + t
     return np.asarray(s)[:, None, None] * np.einsum("tij,tnj->tni", rot, points) + t[:, None, :]
+
+
+@numba.njit(cache=True, nogil=True)
+def robust_similarity_one(src, dst, w0, cutoff, rounds, settled):  # pragma: no cover - compiled
+    """``dst ~ s R src + t`` for one frame, re-weighted by Tukey's biweight of the residuals
+    (``cutoff`` in the units of ``src``, after dividing by the scale): ``rounds`` fits at most, stopping
+    once no weight moves by more than ``settled``. ``src``, ``dst`` (n, 3); ``w0`` (n,) base weights.
+    Returns (s, R (3, 3), t (3,)); the same fits as :func:`weighted_similarity` round by round."""
+    n = src.shape[0]
+    w = w0.copy()
+    s = 1.0
+    rot = np.eye(3)
+    t = np.zeros(3)
+    for it in range(rounds):
+        wsum = 0.0
+        for i in range(n):
+            wsum += w[i]
+        wsum = max(wsum, 1e-9)
+        mu_s = np.zeros(3)
+        mu_d = np.zeros(3)
+        for i in range(n):
+            for c in range(3):
+                mu_s[c] += w[i] * src[i, c] / wsum
+                mu_d[c] += w[i] * dst[i, c] / wsum
+        cov = np.zeros((3, 3))
+        var = 0.0
+        for i in range(n):
+            wi = w[i] / wsum
+            for a in range(3):
+                ai = src[i, a] - mu_s[a]
+                var += wi * ai * ai
+                for b in range(3):
+                    cov[b, a] += wi * (dst[i, b] - mu_d[b]) * ai
+        u, sig, vt = np.linalg.svd(cov)
+        d = 1.0 if np.linalg.det(u @ vt) >= 0 else -1.0
+        for r in range(3):
+            u[r, 2] *= d
+        rot = u @ vt
+        s = (sig[0] + sig[1] + d * sig[2]) / max(var, 1e-18)
+        for c in range(3):
+            t[c] = mu_d[c] - s * (rot[c, 0] * mu_s[0] + rot[c, 1] * mu_s[1] + rot[c, 2] * mu_s[2])
+        if it == rounds - 1:
+            break
+        moved = 0.0
+        for i in range(n):
+            e = 0.0
+            for c in range(3):
+                p = s * (rot[c, 0] * src[i, 0] + rot[c, 1] * src[i, 1] + rot[c, 2] * src[i, 2]) + t[c]
+                e += (dst[i, c] - p) ** 2
+            r = np.sqrt(e) / s / cutoff
+            u2 = min(r, 1.0) ** 2
+            wi = w0[i] * (1.0 - u2) ** 2
+            moved = max(moved, abs(wi - w[i]))
+            w[i] = wi
+        if moved < settled:
+            break
+    return s, rot, t

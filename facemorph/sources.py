@@ -209,7 +209,11 @@ def open_source(spec: str | Path, rotate: int = 0, mirror: bool = False,
                          f"({', '.join(sorted(VIDEO_SUFFIXES))}), an image, a folder or cam:N")
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: empty file")
-    cap = cv2.VideoCapture(str(path))
+    # one decoder thread: FFmpeg's frame threads cost 1.3-1.4x the CPU of one (0.86 vs 1.23 ms a
+    # 512x512 frame, 4.7 vs 6.0 ms at 1080p), and the capture's other stages need that CPU
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, DECODE_THREADS])
+    if not cap.isOpened():
+        cap = cv2.VideoCapture(str(path))  # a build without FFmpeg's parameters: its default backend
     if not cap.isOpened():
         raise ValueError(f"{path}: cannot open video (corrupt, or a codec this OpenCV build lacks)")
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -219,6 +223,10 @@ def open_source(spec: str | Path, rotate: int = 0, mirror: bool = False,
     return FrameSource(str(path), fps, count if count > 0 else -1, False,
                        _video_frames(cap, rotate, mirror, False, max_frames),
                        int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+
+
+#: FFmpeg decoder threads for video files (see open_source).
+DECODE_THREADS = 1
 
 
 def prefetch(frames: Iterator[Frame] | FrameSource, depth: int = 4) -> Iterator[Frame]:

@@ -133,6 +133,7 @@ class Snapshot:
     status: str = ""
     group_weights: NDArray[np.float64] | None = None  # (g, 468) the model's vertex groups
     group_names: list[str] = field(default_factory=list)
+    gaze: NDArray[np.float64] | None = None  # (2, 2) yaw, pitch (rad) per eye (facemorph.gaze)
 
 
 class StudioEngine:
@@ -303,8 +304,9 @@ class StudioEngine:
         added = np.asarray(rows.get("timestamps", np.asarray(gen.added_at, np.int64)), np.float64) if gen and len(
             gen.added_at) else np.zeros(0)
         status = "calibrating the neutral" if gen is None else ""
+        gaze = np.asarray(rows.last("gaze"), np.float64) if found else None
         self._publish(len(rows) - 1, t, item.frame.image, item.landmarks, captured, recon, err,
-                      weights, list(model.names) if model else [], added, status)
+                      weights, list(model.names) if model else [], added, status, gaze)
         if not self._wait_if_paused():
             return
         if self.realtime and not self.source.startswith("cam:"):
@@ -320,11 +322,11 @@ class StudioEngine:
             self._stop.wait(min(wait, 1.0))
 
     def _publish(self, frame: int, t: float, image, landmarks, captured, recon, err, weights, names, added,
-                 status: str) -> None:
+                 status: str, gaze=None) -> None:
         import cv2
 
         from .canonical import load_canonical_face
-        from .preview import draw_landmarks, mesh_edges
+        from .preview import draw_eyes, draw_landmarks, mesh_edges
 
         face = load_canonical_face()
         if self._edges is None:
@@ -337,7 +339,8 @@ class StudioEngine:
                 if scale < 1 else image.copy()
             img = small
             if landmarks is not None and np.isfinite(landmarks[0, 0]):
-                img = draw_landmarks(small, np.asarray(landmarks, np.float64) * scale, self._edges)
+                lm = np.asarray(landmarks, np.float64) * scale
+                img = draw_eyes(draw_landmarks(small, lm, self._edges), lm, gaze)
         retarget = None
         if self._retarget is not None and len(weights):
             w = np.zeros(self._retarget.n_shapes)
@@ -357,7 +360,8 @@ class StudioEngine:
                         np.asarray(added, np.float64), self.settings.threshold_mm, fps,
                         retarget, None if self._retarget is None else self._retarget.faces, status,
                         None if model is None else model.group_weights.copy(),
-                        [] if model is None else list(model.group_names))
+                        [] if model is None else list(model.group_names),
+                        None if gaze is None or not np.isfinite(gaze).all() else np.array(gaze))
         with self._lock:
             self._latest = snap
         if self.on_snapshot is not None:
@@ -396,7 +400,8 @@ class StudioEngine:
                           recon, err if err is not None else (np.zeros(model.n_vertices) if found else None),
                           np.nan_to_num(s.weights[i]) if found else np.zeros(model.n_shapes), list(model.names),
                           added, "playback" + ("" if s.metric is not None else " (no landmarks kept: "
-                                               "the model is shown)"))
+                                               "the model is shown)"),
+                          s.gaze[i] if s.gaze is not None and found else None)
             if not self._wait_if_paused():
                 break
             if self.realtime and t_prev is not None:
@@ -432,7 +437,7 @@ class StudioEngine:
 
     def export(self, path: str | Path) -> Path:
         """Write the current session (.npz), a GLB or a CSV, by the file's suffix."""
-        from .export import write_csv, write_glb
+        from .export import write_csv, write_session_glb
 
         path = Path(path)
         s = self.current_session()
@@ -442,7 +447,7 @@ class StudioEngine:
         if suffix == ".npz":
             return s.save(path)
         if suffix in (".glb", ".gltf"):
-            return write_glb(path, s.model, s.weights, s.timestamps, s.pose)
+            return write_session_glb(path, s)
         if suffix == ".csv":
             return write_csv(path, s)
         raise ValueError(f"{path}: expected .npz (session), .glb or .csv")

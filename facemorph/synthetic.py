@@ -66,8 +66,11 @@ def expression_fields() -> dict[str, NDArray[np.float64]]:
         target = np.interp(v[upper, 0], np.sort(v[lower, 0]), v[lower, 1][np.argsort(v[lower, 0])])
         drop = np.minimum(target - v[upper, 1], 0.0)
         near = _falloff(np.linalg.norm((v[:, :2] - centre[:2]) / [width, width * 0.6], axis=1), 1.0)
-        f[:, 1] = near * drop.mean() * 0.6
+        # the skin above follows the upper lid part way; the lower lid and the corners stay, so the
+        # lids meet where the lower one is
+        f[:, 1] = near * drop.mean() * 0.6 * (v[:, 1] > centre[1])
         f[upper, 1] = drop
+        f[lower, :] = 0.0
         f[contour[np.isin(contour, [33, 133, 263, 362])], :] = 0.0
         fields[f"blink_{side}"] = f
     lips = face.region_mask("upper_lip", "lower_lip", "lips_outer")
@@ -136,16 +139,97 @@ def synthetic_performance(frames: int = 300, fps: float = 30.0, noise_mm: float 
     return SyntheticPerformance(noisy, clean, w, fields, list(names), face.vertices.copy(), face.faces.copy(), fps)
 
 
+def synthetic_eyes():
+    """The canonical face's eyes (facemorph.gaze): each eyeball centre lies behind its lid contour's
+    centre, so that the iris centre sits 1.5 mm in front of the lid plane (the cornea's bulge)."""
+    from .gaze import EYES, IRIS_ROTATION_RADIUS_CM, EyeModel
+
+    face = load_canonical_face()
+    centres = []
+    for side in EYES:
+        c = face.vertices[face.regions[f"{side}_eye_contour"]].mean(axis=0)
+        centres.append(c - [0.0, 0.0, IRIS_ROTATION_RADIUS_CM - 0.15])
+    return EyeModel(np.array(centres))
+
+
+def gaze_trajectory(t: int, rng: np.random.Generator, fps: float = 30.0, rest: int = 0,
+                    max_yaw: float = 0.35, max_pitch: float = 0.25) -> NDArray[np.float64]:
+    """(t, 2) conjugate gaze offsets (yaw, pitch) in radians: ``rest`` frames at zero, then fixations of
+    0.3-1 s joined by 60 ms saccades (smooth steps), uniform within the limits."""
+    out = np.zeros((t, 2))
+    i, cur = rest, np.zeros(2)
+    while i < t:
+        nxt = rng.uniform([-max_yaw, -max_pitch], [max_yaw, max_pitch])
+        n_sac = max(2, int(0.06 * fps))
+        ramp = (1 - np.cos(np.linspace(0, np.pi, n_sac))) / 2
+        end = min(i + n_sac, t)
+        out[i:end] = cur + ramp[: end - i, None] * (nxt - cur)
+        hold = int(rng.uniform(0.3, 1.0) * fps)
+        out[end : min(end + hold, t)] = nxt
+        i, cur = end + hold, nxt
+    return out
+
+
+@dataclass
+class GazeTake:
+    """Image landmarks of a face whose eyes turn by known rotations (head still or moving).
+
+    ``timestamps`` (T,) s; ``landmarks`` (T, 478, 3) image px; ``gaze`` (T, 2, 2) the true gaze per eye
+    (facemorph.gaze conventions); ``pose`` (T, 4, 4); ``image_size`` (w, h); ``eyes`` the EyeModel.
+    The first ``rest_s`` seconds the eyes look at the camera (the capture calibrates on them).
+    """
+
+    timestamps: NDArray[np.float64]
+    landmarks: NDArray[np.float32]
+    gaze: NDArray[np.float64]
+    pose: NDArray[np.float64]
+    image_size: tuple[int, int]
+    eyes: object
+
+
+def gaze_take(seconds: float = 8.0, fps: float = 30.0, image_size: tuple[int, int] = (640, 480),
+              noise_px: float = 0.0, head_motion_deg: float = 10.0, rest_s: float = 2.5, seed: int = 0) -> GazeTake:
+    """A synthetic take for gaze: the canonical face 55 cm from a 63-degree camera, its head turning
+    by up to ``head_motion_deg``, its eyes looking at the camera for ``rest_s`` seconds and then
+    fixating random targets (:func:`gaze_trajectory`), projected exactly (plus ``noise_px``)."""
+    from scipy.spatial.transform import Rotation
+
+    from .gaze import direction_angles, iris_points_for_gaze, toward_camera
+    from .geometry import FaceGeometry
+
+    rng = np.random.default_rng(seed)
+    face = load_canonical_face()
+    eyes = synthetic_eyes()
+    geom = FaceGeometry(*image_size)
+    n = round(seconds * fps)
+    t = np.arange(n) / fps
+    angles = np.stack([head_motion_deg * np.sin(2 * np.pi * t / p) for p in (5.0, 7.0, 11.0)], axis=1)
+    angles[t < rest_s] *= 0.2
+    pose = np.tile(np.eye(4), (n, 1, 1))
+    pose[:, :3, :3] = Rotation.from_euler("xyz", angles, degrees=True).as_matrix()
+    pose[:, :3, 3] = [0.0, 0.0, -55.0]
+    at_camera = direction_angles(toward_camera(pose, np.broadcast_to(eyes.centres, (n, 2, 3))))
+    gaze = at_camera + gaze_trajectory(n, rng, fps, rest=int(rest_s * fps))[:, None, :]
+    iris = iris_points_for_gaze(eyes, gaze)
+    lm = np.empty((n, 478, 3), np.float32)
+    for i in range(n):
+        px = geom.project(np.vstack([face.vertices, iris[i]]), pose[i])
+        lm[i] = px + rng.normal(0.0, noise_px, px.shape) if noise_px else px
+    return GazeTake(t, lm, gaze, pose, image_size, eyes)
+
+
 def landmark_stream(seconds: float, fps: float = 30.0, image_size: tuple[int, int] = (640, 480),
                     noise_px: float = 0.4, gap_fraction: float = 0.01, seed: int = 0,
                     chunk_s: float = 60.0, names: tuple[str, ...] = FIELD_NAMES):
-    """An endless-take stand-in for the landmark stage: ``(timestamp_s, image_landmarks (468, 3)
+    """An endless-take stand-in for the landmark stage: ``(timestamp_s, image_landmarks (478, 3)
     float32)`` for ``seconds`` of a performance of the expression fields, with a slowly moving head
-    (+-15 degrees, 50-70 cm from a 60-degree camera), pixel noise, and short no-face gaps (NaN rows)
-    covering ``gap_fraction`` of the frames. Generated ``chunk_s`` at a time: memory stays bounded
-    for any length."""
+    (+-15 degrees, 50-70 cm from a 60-degree camera), eyes fixating random targets (looking at the
+    camera for the first 2 s), pixel noise, and short no-face gaps (NaN rows) covering
+    ``gap_fraction`` of the frames. Generated ``chunk_s`` at a time: memory stays bounded for any
+    length."""
     from scipy.spatial.transform import Rotation
 
+    from .gaze import direction_angles, iris_points_for_gaze, toward_camera
     from .geometry import FaceGeometry
 
     rng = np.random.default_rng(seed)
@@ -153,9 +237,10 @@ def landmark_stream(seconds: float, fps: float = 30.0, image_size: tuple[int, in
     all_fields = expression_fields()
     fields = np.stack([all_fields[n] for n in names])
     geom = FaceGeometry(*image_size)
+    eyes = synthetic_eyes()
     total = round(seconds * fps)
     per_chunk = max(1, round(chunk_s * fps))
-    nan = np.full((NUM_VERTICES, 3), np.nan, np.float32)
+    nan = np.full((NUM_VERTICES + 10, 3), np.nan, np.float32)
     for start in range(0, total, per_chunk):
         n = min(per_chunk, total - start)
         w = sparse_trajectories(n, len(names), rng, fps, max_active=3, neutral_s=2.0 if start == 0 else 0.0)
@@ -169,13 +254,16 @@ def landmark_stream(seconds: float, fps: float = 30.0, image_size: tuple[int, in
             lost[g : g + 10] = True
         if start == 0:
             lost[: int(2 * fps)] = False  # the neutral at the start is seen
+        pose = np.tile(np.eye(4), (n, 1, 1))
+        pose[:, :3, :3] = rot
+        pose[:, 2, 3] = -dist
+        look = gaze_trajectory(n, rng, fps, rest=int(2 * fps) if start == 0 else 0)
+        gaze = direction_angles(toward_camera(pose, np.broadcast_to(eyes.centres, (n, 2, 3)))) + look[:, None]
+        iris = iris_points_for_gaze(eyes, gaze)
         for i in range(n):
             if lost[i]:
                 yield float(t[i]), nan
                 continue
-            pose = np.eye(4)
-            pose[:3, :3] = rot[i]
-            pose[:3, 3] = [0.0, 0.0, -dist[i]]
-            metric = face.vertices + np.tensordot(w[i], fields, axes=1)
-            px = geom.project(metric, pose) + rng.normal(0.0, noise_px, (NUM_VERTICES, 3))
+            metric = np.vstack([face.vertices + np.tensordot(w[i], fields, axes=1), iris[i]])
+            px = geom.project(metric, pose[i]) + rng.normal(0.0, noise_px, metric.shape)
             yield float(t[i]), px.astype(np.float32)

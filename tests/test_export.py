@@ -226,3 +226,82 @@ def test_usd_round_trip_through_usdskel(tmp_path):
     binding = cache.ComputeSkelBinding(root, UsdSkel.Skeleton(stage.GetPrimAtPath("/Face/Skeleton")),
                                        Usd.PrimDefaultPredicate)
     assert len(binding.GetSkinningTargets()) == 1
+
+
+def _gazing_session() -> Session:
+    """The test session with known gaze: the left eye sweeps in yaw, the right in pitch; a gap."""
+    from dataclasses import replace
+
+    s = _session()
+    t = s.n_frames
+    gaze = np.zeros((t, 2, 2), np.float32)
+    gaze[:, 0, 0] = np.linspace(-0.3, 0.3, t)
+    gaze[:, 1, 1] = np.linspace(0.2, -0.2, t)
+    gaze[~s.found] = np.nan
+    return replace(s, gaze=gaze, eye_centres=np.array([[3.1, 0.6, -0.2], [-3.1, 0.6, -0.2]]))
+
+
+def test_glb_eye_nodes_validate_and_carry_the_gaze(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from facemorph.export import write_session_glb
+    from facemorph.gaze import gaze_rotation
+
+    s = _gazing_session()
+    path = write_session_glb(tmp_path / "eyes.glb", s)
+    report = validate(path)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    back = read_glb(path)
+    assert back["eye_rotation"].shape == (2, s.n_frames, 4)
+    assert np.allclose(back["eye_centres"], s.eye_centres, atol=1e-5)
+    ok = s.found
+    for e in range(2):
+        want = gaze_rotation(s.gaze[ok, e, 0], s.gaze[ok, e, 1])
+        assert np.allclose(Rotation.from_quat(back["eye_rotation"][e][ok]).as_matrix(), want, atol=1e-5)
+    held = Rotation.from_quat(back["eye_rotation"][0][10:13]).as_matrix()
+    assert np.allclose(held, Rotation.from_quat(back["eye_rotation"][0][9]).as_matrix(), atol=1e-6)
+    # no gaze: no eye nodes
+    assert "eye_rotation" not in read_glb(write_session_glb(tmp_path / "plain.glb", _session()))
+
+
+def test_csv_and_livelink_carry_the_gaze(tmp_path):
+    from dataclasses import replace
+
+    from facemorph.export.csv import GAZE_COLUMNS
+    from facemorph.export.livelink import HEADER, write_livelink_csv
+
+    s = _gazing_session()
+    rows = list(csv.reader(write_csv(tmp_path / "g.csv", s).open()))
+    assert tuple(rows[0][-4:]) == GAZE_COLUMNS
+    assert float(rows[1][-4]) == pytest.approx(s.gaze[0, 0, 0], abs=1e-4)
+    assert float(rows[1][-1]) == pytest.approx(s.gaze[0, 1, 1], abs=1e-4)
+    names = ["jawOpen", "eyeBlink_L", "eyeBlink_R", "browInnerUp_L", "browInnerUp_R", "mouthSmile_L",
+             "mouthSmile_R", "mouthFunnel", "mouthPucker", "cheekPuff_L", "cheekPuff_R", "noseSneer_L"]
+    model = replace(s.model, deltas=np.zeros((len(names), 468, 3)), names=names,
+                    shape_group=np.zeros(len(names), np.int64))
+    w = np.zeros((s.n_frames, len(names)), np.float32)
+    w[~s.found] = np.nan
+    ll = list(csv.reader(write_livelink_csv(tmp_path / "ll.csv", replace(s, model=model, weights=w)).open()))
+    col = {n: i for i, n in enumerate(HEADER)}
+    assert float(ll[5][col["LeftEyeYaw"]]) == pytest.approx(s.gaze[4, 0, 0], abs=1e-5)
+    assert float(ll[5][col["RightEyePitch"]]) == pytest.approx(s.gaze[4, 1, 1], abs=1e-5)
+    assert float(ll[5][col["LeftEyeRoll"]]) == 0.0
+    assert float(ll[12][col["LeftEyeYaw"]]) == pytest.approx(s.gaze[9, 0, 0], abs=1e-5)  # a gap holds
+
+
+def test_vmc_bundle_has_eye_bones():
+    from facemorph.export.vmc import frame_bundle
+    from facemorph.gaze import gaze_rotation
+
+    centres = np.array([[3.1, 0.6, -0.2], [-3.1, 0.6, -0.2]])
+    gaze = np.array([[0.2, -0.1], [0.15, 0.05]])
+    dgram = frame_bundle(["a"], np.array([0.5]), np.eye(4), gaze, centres)
+    from pythonosc.osc_bundle import OscBundle
+    from scipy.spatial.transform import Rotation
+
+    msgs = [m for m in OscBundle(dgram.dgram)]
+    bones = {m.params[0]: m.params[1:] for m in msgs if m.address == "/VMC/Ext/Bone/Pos"}
+    assert set(bones) == {"Head", "LeftEye", "RightEye"}
+    assert np.allclose(bones["LeftEye"][:3], centres[0] * 0.01, atol=1e-6)
+    got = Rotation.from_quat(bones["RightEye"][3:]).as_matrix()
+    assert np.allclose(got, gaze_rotation(gaze[1, 0], gaze[1, 1]), atol=1e-6)

@@ -37,7 +37,8 @@ def test_translation_is_reproducible():
     """The ONNX bytes depend only on the TFLite bytes: translating again gives the pinned sha256."""
     for name in ("face_detector", "face_blendshapes"):
         data = models.require_model(name, kind="tflite").read_bytes()
-        assert hashlib.sha256(to_onnx_bytes(data)).hexdigest() == models.MODELS[name].onnx_sha256
+        onnx = to_onnx_bytes(data, image_input=models.MODELS[name].image_input)
+        assert hashlib.sha256(onnx).hexdigest() == models.MODELS[name].onnx_sha256
 
 
 def test_missing_model_names_the_command(tmp_path):
@@ -97,10 +98,11 @@ def test_prelu_forms_agree():
     import onnxruntime as ort
 
     data = models.require_model("face_landmarks_detector", kind="tflite").read_bytes()
-    x = np.random.default_rng(0).random((1, 3, 256, 256), np.float32)
+    x = np.random.default_rng(0).integers(0, 256, (1, 256, 256, 3), np.uint8)
     outs = []
     for form in ("relu-sum", "native"):
-        s = ort.InferenceSession(to_onnx_bytes(data, prelu=form), providers=["CPUExecutionProvider"])
+        s = ort.InferenceSession(to_onnx_bytes(data, prelu=form, image_input=(1 / 255, 0.0)),
+                                 providers=["CPUExecutionProvider"])
         outs.append(s.run(None, {"input": x})[0])
     assert np.abs(outs[0] - outs[1]).max() < LANDMARK_TOL_PX
 
@@ -118,8 +120,7 @@ def _tflite(name: str, x: np.ndarray) -> list[np.ndarray]:
 
 
 def _nhwc(net, image):
-    net._load(image)
-    return net._input.transpose(0, 2, 3, 1).copy()
+    return net.normalised(image)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

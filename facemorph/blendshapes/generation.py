@@ -284,8 +284,7 @@ class AutoGenerator:
             return
         x = self._buffer[: self._buffered] - self.model.neutral
         for _ in range(iterations):
-            a = np.stack([self.solver.solve(f + self.model.neutral, prev=np.zeros(self.model.n_shapes))
-                          for f in x])
+            a = self.solver.solve_many(x + self.model.neutral, chain=False)  # each frame on its own
             ata = a.T @ a
             atx = np.einsum("tk,tnc->knc", a, x)
             wv = self.model.group_weights[self.model.shape_group].T  # (n, k): shape j's weight at vertex v

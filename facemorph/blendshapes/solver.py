@@ -6,9 +6,13 @@ Per frame, with ``A`` the (3n, k) matrix of effective deltas and ``M`` per-verte
 
 The normal matrix ``H = A^T M A + (l2 + lt) I`` is precomputed once per model (and grown by one
 row and column when a shape is added); each frame solves the box-constrained QP
-``min 1/2 a^T H a - c^T a`` with ``c = A^T M (F - B0) + lt a_prev`` exactly, by a primal active-set
-method warm-started from the previous frame's active set. A frame costs one (3n x k) product plus a
-few small Cholesky solves.
+``min 1/2 a^T H a - c^T a`` with ``c = A^T M (F - B0) + lt a_prev`` exactly, by block principal
+pivoting warm-started from the previous frame's active set (compiled: :mod:`.bpp`). A frame costs one
+(3n x k) product plus a few small Cholesky solves; :meth:`BoundedSolver.fit_many` fits a whole
+sequence with one matrix product.
+
+:func:`solve_box_qp` is the same algorithm in plain numpy, kept for small one-off problems (the
+retargeting's matching) and as a second implementation that the tests hold the compiled one to.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs
 
 from ..tolerances import GRAM_RIDGE_REL, KKT_RTOL
 from ..validation import as_array, check_vertices
+from .bpp import BoxQP
 from .model import BlendshapeModel
 
 #: Upper bound on active-set iterations; each one fixes or frees a variable, so 3k is ample.
@@ -54,6 +59,23 @@ class FitResult:
     sse_cm2: float
     group_rms_mm: NDArray[np.float64]
     residual: NDArray[np.float64]
+
+
+@dataclass
+class SequenceErrors:
+    """The fits of T frames: ``weights`` (T, k); ``rms_mm``, ``max_mm`` (T,) mm; ``sse_cm2`` (T,) cm^2;
+    ``group_rms_mm`` (T, g) mm."""
+
+    weights: NDArray[np.float64]
+    rms_mm: NDArray[np.float64]
+    max_mm: NDArray[np.float64]
+    sse_cm2: NDArray[np.float64]
+    group_rms_mm: NDArray[np.float64]
+
+    def row(self, i: int) -> FitResult:
+        """Frame ``i`` as a :class:`FitResult` (without the residual: None)."""
+        return FitResult(self.weights[i], float(self.rms_mm[i]), float(self.max_mm[i]), float(self.sse_cm2[i]),
+                         self.group_rms_mm[i], None)
 
 
 def _cholesky(h: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -175,12 +197,22 @@ class BoundedSolver:
         self._am = eff * self._m3  # (k, 3n): rows of A^T M
         self._gram = self._am @ eff.T
         self._h = self._make_hessian()
-        self._factors = FactorCache(self._h)
+        self._qp = BoxQP(self._h)
         self.prev = np.zeros(model.n_shapes)
 
     @property
     def k(self) -> int:
         return len(self._a)
+
+    @property
+    def prev(self) -> NDArray[np.float64]:
+        """The last frame's weights (k,): the temporal term's anchor and the warm start's pattern."""
+        return self._prev
+
+    @prev.setter
+    def prev(self, value: ArrayLike) -> None:
+        self._prev = np.array(value, np.float64).reshape(self.k)
+        self._qp.state[:] = self._qp.pattern(self._prev)
 
     def add_shape(self, model: BlendshapeModel) -> None:
         """Adopt ``model``, which is this solver's model plus new shapes at the end (incremental Gram)."""
@@ -194,8 +226,9 @@ class BoundedSolver:
         self._am = np.concatenate([self._am, new_m])
         self._gram = gram
         self._h = self._make_hessian()
-        self._factors = FactorCache(self._h)
-        self.prev = np.concatenate([self.prev, np.zeros(len(new))])
+        prev = self._prev
+        self._qp = BoxQP(self._h)
+        self.prev = np.concatenate([prev, np.zeros(len(new))])
         self.model = model
 
     def hessian(self) -> NDArray[np.float64]:
@@ -209,13 +242,46 @@ class BoundedSolver:
 
     def solve(self, frame: NDArray[np.float64], prev: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Weights (k,) for one frame (n, 3) cm; ``prev`` defaults to the last frame's weights."""
-        prev = self.prev if prev is None else prev
         c = self._am @ (frame.reshape(-1) - self._neutral)
         if self.lt:
-            c = c + self.lt * prev
-        a = solve_box_qp(self._h, c, x0=prev, factors=self._factors)
-        self.prev = a
+            c += self.lt * (self.prev if prev is None else prev)
+        # the previous frame's own final pattern is the warm start, unless a ``prev`` is given
+        a = self._qp.solve(c, prev)
+        self._prev = a
         return a
+
+    def solve_many(self, frames: NDArray[np.float64], chain: bool = True) -> NDArray[np.float64]:
+        """Weights (T, k) for (T, n, 3) frames in one matrix product: ``chain`` warm-starts each frame
+        from the one before (a sequence; the temporal term ``lt`` then links them too), else every
+        frame starts at zero on its own (a set of unrelated frames, as the refinement's reservoir)."""
+        f = np.asarray(frames, np.float64).reshape(len(frames), -1)
+        c = (f - self._neutral) @ self._am.T
+        if self.k == 0:
+            return np.zeros((len(f), 0))
+        if self.lt and chain:  # the temporal term needs the previous frame's answer: one at a time
+            out = np.empty_like(c)
+            prev = self.prev
+            for i in range(len(c)):
+                prev = out[i] = self._qp.solve(c[i] + self.lt * prev)
+            self._prev = prev
+            return out
+        out = self._qp.solve_many(c, None if chain else np.zeros(self.k), chain=chain)
+        if chain and len(out):
+            self._prev = out[-1]
+        return out
+
+    def fit_many(self, frames: ArrayLike) -> SequenceErrors:
+        """Fit (T, n, 3) frames as a sequence (warm-started frame to frame) and report their errors,
+        vectorised: the offline path (refits, held-out fits)."""
+        f = np.asarray(frames, np.float64)
+        if f.ndim != 3 or f.shape[1:] != (self.model.n_vertices, 3):
+            raise ValueError(f"frames: expected (T, {self.model.n_vertices}, 3) cm, got {f.shape}")
+        a = self.solve_many(f)
+        r = f - (self._neutral + a @ self._a).reshape(f.shape)
+        e2 = (r**2).sum(axis=2)
+        group = np.sqrt((e2 @ self._gw.T) / self._gw_sum) * 10.0
+        return SequenceErrors(a, np.sqrt(e2.mean(axis=1)) * 10.0, np.sqrt(e2.max(axis=1)) * 10.0, e2.sum(axis=1),
+                              group)
 
     def fit(self, frame: ArrayLike, prev: NDArray[np.float64] | None = None) -> FitResult:
         """Fit one frame (n, 3) cm and report its errors."""
@@ -226,10 +292,11 @@ class BoundedSolver:
 
     def report(self, frame: NDArray[np.float64], a: NDArray[np.float64], recon: NDArray[np.float64]) -> FitResult:
         r = frame - recon
-        e2 = (r**2).sum(axis=1)
+        e2 = np.einsum("ij,ij->i", r, r)
         group = np.sqrt((self._gw @ e2) / self._gw_sum) * 10.0
         return FitResult(a, float(np.sqrt(e2.mean()) * 10.0), float(np.sqrt(e2.max()) * 10.0),
                          float(e2.sum()), group, r)
 
     def reset(self) -> None:
+        """Forget the previous frame (its weights and its warm-start pattern)."""
         self.prev = np.zeros(self.k)

@@ -1,12 +1,14 @@
 """glTF 2.0 binary (GLB) export with pygltflib: morph targets, weight animation and head pose.
 
 Layout: node 0 ``head`` (animated rotation and translation: the head pose, face frame -> camera
-frame) with child node 1 ``face`` holding the mesh. The mesh has the neutral (POSITION, NORMAL,
-indices) and one morph target per blendshape (POSITION deltas with accessor min/max), with names in
-``mesh.extras.targetNames``. One animation samples every frame: weights (frame-major, LINEAR or
-STEP) and the head's rotation and translation. Units: metres (facemorph's cm / 100); axes +Y up,
-right-handed, +Z toward the viewer (the face frame already is). Frames without a face hold the last
-pose and weights.
+frame) with child node 1 ``face`` holding the mesh, and, when the session has gaze, children 2
+``leftEye`` and 3 ``rightEye`` (the subject's sides) at the eyeball centres with animated rotations
+(``R_y(yaw) R_x(pitch)``, facemorph.gaze: identity looks along +Z; parent an eyeball mesh to them).
+The mesh has the neutral (POSITION, NORMAL, indices) and one morph target per blendshape (POSITION
+deltas with accessor min/max), with names in ``mesh.extras.targetNames``. One animation samples
+every frame: weights (frame-major, LINEAR or STEP), the head's rotation and translation, and the
+eyes' rotations. Units: metres (facemorph's cm / 100); axes +Y up, right-handed, +Z toward the
+viewer (the face frame already is). Frames without a face hold the last pose, weights and gaze.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from numpy.typing import NDArray
 from ..blendshapes.model import BlendshapeModel
 from ..files import atomic_write
 from ..render import vertex_normals
-from .animation import pose_tracks, weight_track
+from .animation import gaze_quaternions, pose_tracks, weight_track
 
 CM_TO_M = 0.01
 INTERPOLATIONS = ("LINEAR", "STEP")
@@ -40,12 +42,18 @@ class _Blob:
         return offset, len(raw)
 
 
+#: Eye node names, in facemorph.gaze's eye order (the subject's left, then right).
+EYE_NODES = ("leftEye", "rightEye")
+
+
 def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floating] | None = None,
               times: NDArray[np.floating] | None = None, pose: NDArray[np.floating] | None = None,
-              interpolation: str = "LINEAR") -> Path:
+              interpolation: str = "LINEAR", gaze: NDArray[np.floating] | None = None,
+              eye_centres: NDArray[np.floating] | None = None) -> Path:
     """Write a GLB: the model, and when ``weights`` (T, k) and ``times`` (T,) s are given, its animation.
 
-    ``pose`` (T, 4, 4) face -> camera in cm animates the head node.
+    ``pose`` (T, 4, 4) face -> camera in cm animates the head node; ``gaze`` (T, 2, 2) radians with
+    ``eye_centres`` (2, 3) cm (face frame) add the animated eye nodes.
     """
     import pygltflib as g
 
@@ -79,7 +87,12 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     if model.n_shapes:
         mesh.weights = [0.0] * model.n_shapes
     gltf.meshes.append(mesh)
-    gltf.nodes.extend([g.Node(name="head", children=[1]), g.Node(name="face", mesh=0)])
+    eyes = (gaze is not None and eye_centres is not None and weights is not None
+            and np.isfinite(np.asarray(gaze, np.float64)).any())
+    gltf.nodes.extend([g.Node(name="head", children=[1, 2, 3] if eyes else [1]), g.Node(name="face", mesh=0)])
+    if eyes:
+        for name, centre in zip(EYE_NODES, np.asarray(eye_centres, np.float64), strict=True):
+            gltf.nodes.append(g.Node(name=name, translation=[float(x) for x in centre * CM_TO_M]))
     gltf.scenes.append(g.Scene(nodes=[0]))
     if weights is not None and times is not None and len(times):
         t = np.asarray(times, np.float64)
@@ -101,6 +114,12 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
                 anim.samplers.append(g.AnimationSampler(input=inp, output=out, interpolation=interpolation))
                 anim.channels.append(g.AnimationChannel(sampler=len(anim.samplers) - 1,
                                                         target=g.AnimationChannelTarget(node=0, path=path_name)))
+        if eyes:
+            for e, quat in enumerate(gaze_quaternions(gaze)):
+                out = accessor(quat.astype(np.float32), g.VEC4, g.FLOAT)
+                anim.samplers.append(g.AnimationSampler(input=inp, output=out, interpolation=interpolation))
+                anim.channels.append(g.AnimationChannel(sampler=len(anim.samplers) - 1,
+                                                        target=g.AnimationChannelTarget(node=2 + e, path="rotation")))
         if anim.channels:
             gltf.animations.append(anim)
     gltf.buffers.append(g.Buffer(byteLength=len(blob.data)))
@@ -116,9 +135,19 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     return path
 
 
+def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", shapes_only: bool = False) -> Path:
+    """:func:`write_glb` of a :class:`~facemorph.session.Session`: its model, weights, head pose and
+    gaze (``shapes_only``: the model alone)."""
+    if shapes_only:
+        return write_glb(path, session.model)
+    return write_glb(path, session.model, session.weights, session.timestamps, session.pose, interpolation,
+                     getattr(session, "gaze", None), getattr(session, "eye_centres", None))
+
+
 def read_glb(path: str | Path) -> dict[str, NDArray]:
     """Arrays back from a GLB (or .gltf) written by :func:`write_glb` (cm): neutral, deltas, faces,
-    names, times, weights, rotation (x, y, z, w), translation."""
+    names, times, weights, rotation (x, y, z, w), translation, and with eyes ``eye_rotation`` (2, T, 4)
+    and ``eye_centres`` (2, 3)."""
     import pygltflib as g
 
     gltf = g.GLTF2().load(str(path))
@@ -151,8 +180,13 @@ def read_glb(path: str | Path) -> dict[str, NDArray]:
             values = read(sampler.output).astype(np.float64)
             if ch.target.path == "weights":
                 out["weights"] = values.reshape(len(out["times"]), -1)
-            elif ch.target.path == "rotation":
+            elif ch.target.path == "rotation" and ch.target.node == 0:
                 out["rotation"] = values
+            elif ch.target.path == "rotation":
+                out.setdefault("eye_rotation", []).append(values)
             elif ch.target.path == "translation":
                 out["translation"] = values / CM_TO_M
+    if "eye_rotation" in out:
+        out["eye_rotation"] = np.stack(out["eye_rotation"])
+        out["eye_centres"] = np.array([gltf.nodes[2 + e].translation for e in range(2)], np.float64) / CM_TO_M
     return out

@@ -3,7 +3,8 @@
 Written when the shapes carry ARKit names, for example after retargeting onto an ARKit rig such as
 ICT-FaceKit. Names match case-insensitively, with ``_L``/``_R`` accepted for ``Left``/``Right``;
 where a rig splits an ARKit shape in two (ICT's ``browInnerUp_L``/``_R``, ``cheekPuff_L``/``_R``)
-the halves are averaged. Head yaw, pitch and roll are radians; the eye columns are 0 (no gaze yet).
+the halves are averaged. Head yaw, pitch and roll are radians; the eye columns are each eye's gaze
+(yaw, pitch in radians in the face frame, roll 0; facemorph.gaze), 0 when the session has none.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> P
     w = weight_track(session.weights)
     quat, _ = pose_tracks(session.pose)
     ypr = Rotation.from_quat(quat).as_euler("YXZ")  # yaw about +y, pitch about +x, roll about +z
+    eyes = eye_columns(session)
     if fps is None:
         dt = np.diff(session.timestamps)
         fps = float(1.0 / np.median(dt)) if len(dt) else 30.0
@@ -85,5 +87,20 @@ def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> P
             hh, mm, ss = int(t // 3600), int(t % 3600 // 60), int(t % 60)
             code = f"{hh:02d}:{mm:02d}:{ss:02d}:{int(frame % fps):02d}.{round((frame % 1) * 1000) % 1000:03d}"
             values = [float(np.mean(w[i, columns[j]])) if j in columns else 0.0 for j in range(52)]
-            out.writerow([code, 61, *(f"{v:.6f}" for v in values), *(f"{a:.6f}" for a in ypr[i]), *(["0.000000"] * 6)])
+            out.writerow([code, 61, *(f"{v:.6f}" for v in values), *(f"{a:.6f}" for a in ypr[i]),
+                          *(f"{a:.6f}" for a in eyes[i])])
     return path
+
+
+def eye_columns(session) -> np.ndarray:
+    """(T, 6): LeftEyeYaw, LeftEyePitch, LeftEyeRoll, RightEyeYaw, ... in radians (gaps held; zeros
+    without gaze). The same rotations as the head's columns: yaw about +y, pitch about +x."""
+    from .animation import hold_gaps
+
+    out = np.zeros((session.n_frames, 6))
+    gaze = getattr(session, "gaze", None)
+    if gaze is not None and np.isfinite(gaze).any():
+        g = hold_gaps(gaze)
+        out[:, [0, 1]] = g[:, 0]
+        out[:, [3, 4]] = g[:, 1]
+    return out

@@ -2,7 +2,9 @@
 
 Every frame is one OSC bundle: ``/VMC/Ext/Blend/Val (name, value)`` for each shape, then
 ``/VMC/Ext/Blend/Apply``, then ``/VMC/Ext/Bone/Pos ("Head", px, py, pz, qx, qy, qz, qw)`` (metres,
-face frame -> camera frame). Sending runs on its own thread behind a small queue: a slow network or
+face frame -> camera frame) and, with gaze, ``/VMC/Ext/Bone/Pos ("LeftEye" | "RightEye", ...)``: each
+eye bone at its eyeball centre relative to the head (metres), rotated by its gaze (facemorph.gaze:
+the subject's sides, identity looking along +z). Sending runs on its own thread behind a small queue: a slow network or
 receiver never blocks the capture; when the queue is full the oldest frame is dropped and counted.
 """
 
@@ -35,8 +37,24 @@ def parse_vmc_url(url: str) -> tuple[str, int]:
     return p.hostname or DEFAULT_HOST, port
 
 
-def frame_bundle(names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None):
-    """The OSC bundle of one frame (python-osc objects)."""
+#: VMC / VRM humanoid bone names of the eyes, in facemorph.gaze's eye order.
+EYE_BONES = ("LeftEye", "RightEye")
+
+
+def _bone(name: str, position: NDArray[np.floating], quat: NDArray[np.floating]):
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    msg = OscMessageBuilder("/VMC/Ext/Bone/Pos")
+    msg.add_arg(name)
+    for x in (*position, *quat):
+        msg.add_arg(float(x))
+    return msg.build()
+
+
+def frame_bundle(names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None,
+                 gaze: NDArray[np.floating] | None = None, eye_centres: NDArray[np.floating] | None = None):
+    """The OSC bundle of one frame (python-osc objects); ``gaze`` (2, 2) rad and ``eye_centres``
+    (2, 3) cm add the eye bones."""
     from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
     from pythonosc.osc_message_builder import OscMessageBuilder
 
@@ -48,12 +66,13 @@ def frame_bundle(names: list[str], weights: NDArray[np.floating], pose: NDArray[
         bundle.add_content(msg.build())
     bundle.add_content(OscMessageBuilder("/VMC/Ext/Blend/Apply").build())
     if pose is not None and np.isfinite(pose).all():
-        quat = Rotation.from_matrix(pose[:3, :3]).as_quat()
-        msg = OscMessageBuilder("/VMC/Ext/Bone/Pos")
-        msg.add_arg("Head")
-        for x in (*(pose[:3, 3] * 0.01), *quat):
-            msg.add_arg(float(x))
-        bundle.add_content(msg.build())
+        bundle.add_content(_bone("Head", pose[:3, 3] * 0.01, Rotation.from_matrix(pose[:3, :3]).as_quat()))
+    if gaze is not None and eye_centres is not None and np.isfinite(gaze).all():
+        from ..gaze import gaze_rotation
+
+        rot = gaze_rotation(np.asarray(gaze)[:, 0], np.asarray(gaze)[:, 1])
+        for e, name in enumerate(EYE_BONES):
+            bundle.add_content(_bone(name, np.asarray(eye_centres)[e] * 0.01, Rotation.from_matrix(rot[e]).as_quat()))
     return bundle.build()
 
 
@@ -71,8 +90,10 @@ class VmcStreamer:
         self._thread = threading.Thread(target=self._run, name="facemorph-vmc", daemon=True)
         self._thread.start()
 
-    def send(self, names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None) -> None:
-        item = (list(names), np.array(weights, np.float64), None if pose is None else np.array(pose))
+    def send(self, names: list[str], weights: NDArray[np.floating], pose: NDArray[np.floating] | None,
+             gaze: NDArray[np.floating] | None = None, eye_centres: NDArray[np.floating] | None = None) -> None:
+        item = (list(names), np.array(weights, np.float64), None if pose is None else np.array(pose),
+                None if gaze is None else np.array(gaze), None if eye_centres is None else np.array(eye_centres))
         try:
             self._queue.put_nowait(item)
         except queue.Full:

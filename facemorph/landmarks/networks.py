@@ -20,6 +20,7 @@ Both agree with the TFLite interpreter within 1e-3 px (``tests/test_models.py``)
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 from collections.abc import Callable
@@ -40,6 +41,8 @@ NUM_MESH = 468
 #: The blendshape network's input: 146 of the 478 points, as (x, y) image pixels.
 NUM_BLENDSHAPE_POINTS = 146
 BACKENDS = ("auto", "onnxruntime", "openvino")
+#: OpenVINO's compiled-network cache, a folder beside the ONNX files.
+OPENVINO_CACHE = "openvino-cache"
 
 
 def _onnxruntime_runner(path: Path, threads: int, flush_denormals: bool) -> Callable:
@@ -65,14 +68,31 @@ def _onnxruntime_runner(path: Path, threads: int, flush_denormals: bool) -> Call
     return run
 
 
-def _openvino_runner(path: Path, threads: int) -> Callable:
+@functools.cache
+def _openvino_core(cache: Path):
+    """One OpenVINO runtime per process, caching compiled networks in ``cache`` (when writable)."""
     import openvino as ov
 
     core = ov.Core()
+    try:
+        cache.mkdir(exist_ok=True)
+        core.set_property({"CACHE_DIR": str(cache)})
+    except OSError:  # a read-only model folder: compile every time
+        log.debug("OpenVINO cache %s is not writable", cache)
+    return core
+
+
+def _openvino_runner(path: Path, threads: int) -> Callable:
+    # compiled networks are cached beside the models; given the file's path, OpenVINO loads a cached
+    # network without reading the ONNX again (0.7 s of compiling becomes ~0.05 s)
+    core = _openvino_core(path.parent / OPENVINO_CACHE)
     # f32 inference precision: OpenVINO picks bf16 by default on CPUs that have it
-    compiled = core.compile_model(core.read_model(str(path)), "CPU", {
+    compiled = core.compile_model(str(path), "CPU", {
         "INFERENCE_NUM_THREADS": max(1, int(threads)), "INFERENCE_PRECISION_HINT": "f32",
-        "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1})
+        "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+        # no pinning: two networks on two threads (the landmark stage and the consumer) must not be
+        # pinned to one core, and the OS balances them with decoding and fitting better than pinning
+        "ENABLE_CPU_PINNING": False})
     request = compiled.create_infer_request()
     outputs = list(compiled.outputs)
 
@@ -125,31 +145,27 @@ def make_runner(path: Path, threads: int = 1, flush_denormals: bool = False, bac
 
 
 class _Network:
-    """A compiled network plus a preallocated NCHW float32 input buffer for square RGB crops."""
+    """A compiled image network: it takes the RGB uint8 crop itself (the ONNX graph casts, normalises
+    to the network's input range and transposes: facemorph.models.convert's ``image_input``)."""
 
     size: int
     name: str
-    scale: float
-    offset: float
 
     def __init__(self, model_folder: Path | None = None, threads: int = 1, flush_denormals: bool = False,
                  backend: str | None = None) -> None:
         self.run = make_runner(models.require_model(self.name, folder=model_folder), threads, flush_denormals,
                                backend)
-        self._input = np.zeros((1, 3, self.size, self.size), np.float32)
 
-    def _load(self, image: NDArray[np.uint8]) -> None:
-        # HWC uint8 -> CHW float32 in place: x * scale + offset.
-        np.multiply(image.transpose(2, 0, 1), self.scale, out=self._input[0], casting="unsafe")
-        if self.offset:
-            self._input += self.offset
+    def normalised(self, image: NDArray[np.uint8]) -> NDArray[np.float32]:
+        """The network's input as TFLite sees it: (1, size, size, 3) float32 in its range (tests)."""
+        scale, offset = models.MODELS[self.name].image_input
+        return (image[None].astype(np.float32) * np.float32(scale) + np.float32(offset)).astype(np.float32)
 
     def _run(self, image: NDArray[np.uint8]) -> list[NDArray[np.float32]]:
         if image.shape != (self.size, self.size, 3) or image.dtype != np.uint8:
             raise ValueError(f"image: expected ({self.size}, {self.size}, 3) uint8, "
                              f"got {image.shape} {image.dtype}")
-        self._load(image)
-        return self.run(self._input)
+        return self.run(np.ascontiguousarray(image)[None])
 
 
 class DetectorNet(_Network):
@@ -157,8 +173,6 @@ class DetectorNet(_Network):
 
     name = "face_detector"
     size = DETECTOR_SIZE
-    scale = 2.0 / 255.0
-    offset = -1.0
 
     def __call__(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         regressors, logits = self._run(image)
@@ -171,8 +185,6 @@ class LandmarkNet(_Network):
 
     name = "face_landmarks_detector"
     size = LANDMARK_SIZE
-    scale = 1.0 / 255.0
-    offset = 0.0
     points = NUM_LANDMARKS
 
     def __call__(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], float, float]:
@@ -186,8 +198,6 @@ class LegacyLandmarkNet(_Network):
 
     name = "face_landmark_v1"
     size = 192
-    scale = 1.0 / 255.0
-    offset = 0.0
     points = NUM_MESH
 
     def __call__(self, image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], float, float]:

@@ -9,8 +9,10 @@ Layout. TFLite tensors are NHWC; ONNX convolutions are NCHW. Every tensor carrie
 ``"nchw"`` for 4-D activations that flow from the image input or from a convolution, ``"native"``
 (TFLite's own axis order) for everything else. Layout-aware operators (convolution, pooling,
 padding, element-wise arithmetic, activations, concatenation) keep NCHW; any other operator gets its
-input transposed back to native order first. Graph inputs of rank 4 are NCHW (the caller feeds
-``(1, 3, H, W)``); graph outputs are native, with TFLite's shapes.
+input transposed back to native order first. Graph inputs of rank 4 are NCHW float32 (the caller
+feeds ``(1, 3, H, W)``), or with ``image_input=(scale, offset)`` the image itself: ``(1, H, W, 3)``
+uint8 RGB, cast, scaled (``x * scale + offset``) and transposed inside the graph, where the runtime
+does it faster than numpy would outside. Graph outputs are native, with TFLite's shapes.
 
 Float16 weights are widened to float32 once (DEQUANTIZE of a constant is folded), so the ONNX model
 is plain float32. The output is deterministic: tensor names are ``t<index>`` in flatbuffer order,
@@ -154,13 +156,16 @@ def _tensor_value(model, graph, index: int) -> NDArray | None:
     return np.frombuffer(buf.DataAsNumpy().tobytes(), dtypes[t.Type()]).reshape(shape).copy()
 
 
-def convert(tflite_bytes: bytes, prelu: str = "relu-sum"):
+def convert(tflite_bytes: bytes, prelu: str = "relu-sum", image_input: tuple[float, float] | None = None):
     """Translate one TFLite model to an ``onnx.ModelProto``.
 
     Parameters
     ----------
     tflite_bytes
         The flatbuffer.
+    image_input
+        ``(scale, offset)``: the rank-4 input becomes a ``(1, H, W, 3)`` uint8 image, normalised in the
+        graph as ``x * scale + offset`` (the network's own input range); None: NCHW float32 input.
     prelu
         ``"relu-sum"`` (default): PReLU as ``alpha * x + (1 - alpha) * relu(x)``, which onnxruntime
         fuses into its blocked-layout convolutions (3x faster than its own PRelu kernel on the face
@@ -190,9 +195,19 @@ def convert(tflite_bytes: bytes, prelu: str = "relu-sum"):
     inputs = []
     for k in range(sub.InputsLength()):
         t = g.tensors[sub.Inputs(k)]
+        name = "input" if sub.InputsLength() == 1 else f"input_{k}"
+        if len(t.shape) == 4 and image_input is not None:
+            scale, offset = image_input
+            inputs.append(helper.make_tensor_value_info(name, TensorProto.UINT8, list(t.shape)))
+            x = g.node("Cast", [name], to=TensorProto.FLOAT)
+            x = g.node("Mul", [x, g.constant(np.float32(scale))])
+            if offset:
+                x = g.node("Add", [x, g.constant(np.float32(offset))])
+            t.name, t.layout = g.node("Transpose", [x], perm=list(_NHWC_TO_NCHW)), "nchw"
+            continue
         t.layout = "nchw" if len(t.shape) == 4 else "native"
         shape = [t.shape[i] for i in _NHWC_TO_NCHW] if t.layout == "nchw" else list(t.shape)
-        t.name = "input" if sub.InputsLength() == 1 else f"input_{k}"
+        t.name = name
         inputs.append(helper.make_tensor_value_info(t.name, TensorProto.FLOAT, shape))
 
     for j in range(sub.OperatorsLength()):
@@ -424,6 +439,7 @@ def _strided_slice(g: _Graph, op, ins: list[_Tensor], out: _Tensor) -> None:
     _set(out, y, "native")
 
 
-def to_onnx_bytes(tflite_bytes: bytes, prelu: str = "relu-sum") -> bytes:
+def to_onnx_bytes(tflite_bytes: bytes, prelu: str = "relu-sum",
+                  image_input: tuple[float, float] | None = None) -> bytes:
     """:func:`convert`, serialised deterministically."""
-    return convert(tflite_bytes, prelu).SerializeToString(deterministic=True)
+    return convert(tflite_bytes, prelu, image_input).SerializeToString(deterministic=True)

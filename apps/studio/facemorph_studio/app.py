@@ -346,8 +346,12 @@ class StudioWindow:
             if len(self._display_times) > 1 else 0.0
         rms = snap.history_mm[-1] if len(snap.history_mm) else float("nan")
         state = "paused" if eng.paused else ("finished" if eng.done.is_set() else snap.status or "running")
+        gaze = ""
+        if snap.gaze is not None:
+            d = np.degrees(snap.gaze)
+            gaze = f"gaze L {d[0, 0]:+4.0f}/{d[0, 1]:+4.0f} R {d[1, 0]:+4.0f}/{d[1, 1]:+4.0f} deg  |  "
         self.status.text = (f"{state}  |  capture {snap.capture_fps:5.1f} fps  |  display {disp:5.1f} fps  |  "
-                            f"frame {snap.frame}  |  {len(snap.names)} shapes  |  RMS {rms:.2f} mm  |  "
+                            f"frame {snap.frame}  |  {len(snap.names)} shapes  |  RMS {rms:.2f} mm  |  {gaze}"
                             f"threshold {snap.threshold_mm:.2f} mm  |  {Path(eng.source).name}")
 
     def _mesh(self, name: str, v: np.ndarray, f: np.ndarray, colours: np.ndarray) -> None:
