@@ -10,7 +10,9 @@ Per clip (the shared clips and the demo clip):
   benchmarks/landmarks.py): legacy FaceMesh, FaceMesh with ``refine_landmarks=True``, and the tasks
   FaceLandmarker in VIDEO mode with blendshapes and matrices on.
 
-The goals (the eyes issue): >= 1.0x FaceMesh refined and >= 2.0x FaceLandmarker. Also reported: how
+The goals (the eyes issue): >= 1.0x FaceMesh refined and >= 2.0x FaceLandmarker. Two ratios each:
+end to end (facemorph's start-up counted, MediaPipe's graph start-up not: the stricter reading, as
+this benchmark always measured) and steady (both without their start-up). Also reported: how
 well the personalised model captured the blinks, as the best single shape's correlation with the blink
 (FaceLandmarker's mean eyeBlink score on real clips, the known blink weight on the demo).
 
@@ -59,19 +61,26 @@ def main(argv=None) -> int:
     for clip in clips:
         decoded = list(open_source(clip, max_frames=args.max_frames))
         t = len(decoded)
-        best = {}
+        best: dict[str, float] = {}
         session = None
+
+        def keep(key: str, value: float, best: dict[str, float] = best) -> None:
+            best[key] = max(best.get(key, -np.inf), value)
+
         for _ in range(args.repeat):
             src = FrameSource(clip.name, 30.0, t, False, iter([Frame(f.image, f.timestamp, f.index) for f in decoded]))
             t0 = time.perf_counter()
             s_mem = capture(src, None)
-            best["mem"] = max(best.get("mem", 0.0), t / (time.perf_counter() - t0))
+            keep("mem", t / (time.perf_counter() - t0))
             t0 = time.perf_counter()
             session = capture(clip, None, max_frames=args.max_frames)
-            best["file"] = max(best.get("file", 0.0), t / (time.perf_counter() - t0))
+            wall = time.perf_counter() - t0
+            keep("file", t / wall)
+            keep("file steady", t / (wall - session.provenance["stats"]["startup_s"]))
             for engine in ("facemesh", "refined", "landmarker"):
                 ref = run_mediapipe(engine, clip)
-                best[engine] = max(best.get(engine, 0.0), len(ref["landmarks"]) / float(ref["seconds"]))
+                keep(engine, len(ref["landmarks"]) / float(ref["seconds"]))
+                keep(f"{engine} startup", -float(ref["startup_seconds"]))  # the smallest start-up
                 if engine == "landmarker":
                     fl = ref
         live = capture(clip, None, live=True, max_frames=args.max_frames)
@@ -88,12 +97,17 @@ def main(argv=None) -> int:
             "x FaceMesh": round(best["file"] / best["facemesh"], 2),
             "x refined": round(best["file"] / best["refined"], 2),
             "x FaceLandmarker": round(best["file"] / best["landmarker"], 2),
+            "start-up s fm/refined/FL": f"{session.provenance['stats']['startup_s']:.2f}/"
+                                        f"{-best['refined startup']:.2f}/{-best['landmarker startup']:.2f}",
+            "steady x refined": round(best["file steady"] / best["refined"], 2),
+            "steady x FaceLandmarker": round(best["file steady"] / best["landmarker"], 2),
             "live dropped": live.provenance["stats"]["dropped"],
             "stage fps L/A/G/F": f"{stages['landmarks']}/{stages['arkit']}/{stages['geometry']}/{stages['fit']}",
             "blink shape r": round(best_shape_r(session.weights, blink), 3),
         })
     cols = ["clip", "frames", "shapes", "facemorph fps (decoded)", "facemorph fps (with decode)", "FaceMesh fps",
-            "refined fps", "FaceLandmarker fps", "x FaceMesh", "x refined", "x FaceLandmarker", "live dropped",
+            "refined fps", "FaceLandmarker fps", "x FaceMesh", "x refined", "x FaceLandmarker",
+            "start-up s fm/refined/FL", "steady x refined", "steady x FaceLandmarker", "live dropped",
             "stage fps L/A/G/F", "blink shape r"]
     print(f"facemorph backend: {backend}")
     print(table(rows, cols))

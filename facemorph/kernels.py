@@ -1,0 +1,16 @@
+"""The project's compiled (numba) kernels, in one list: compiling them once at set-up fills numba's
+disk cache, so no capture pays the first compile (~2 s)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def warm_up() -> None:
+    """Compile, or load from the disk cache, every numba kernel of the library."""
+    from .blendshapes.bpp import warm_up as bpp_warm_up
+    from .procrustes import robust_similarity_one
+
+    bpp_warm_up()
+    pts = np.random.default_rng(0).normal(size=(8, 3))
+    robust_similarity_one(pts, pts * 2.0 + 1.0, np.ones(8), 0.5, 2, 1e-3)
