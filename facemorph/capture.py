@@ -53,6 +53,18 @@ from .take import FrameStore, TakeRows
 from .validation import check_vertices
 
 NUM_LANDMARKS = NUM_WITH_IRIS
+RIGS = ("arkit", "none")
+#: An eye whose eyeBlink score passes this is closing: its gaze is held (see Capture._open_eye_gaze).
+BLINK_GATE = 0.4
+#: Capture._relaxed: the named shapes whose expression on the neutral is taken out, and the reading
+#: under which it is left alone (noise).
+RELAXED_PREFIXES = ("mouth", "jaw", "cheek", "nose")
+RELAX_MIN = 0.1
+RELAX_MAX = 0.75
+#: Frames of a new track that grow no shapes: the tracker's first crops come from the detector's box
+#: and its landmarks move 2x more from frame to frame until the region follows the face (the demo:
+#: 0.9, 0.6, 0.5 px, then 0.4 px at rest).
+TRACK_SETTLE_FRAMES = 2
 
 log = logging.getLogger(__name__)
 
@@ -95,10 +107,32 @@ class CaptureSettings:
     backend: str | None = None
     #: MediaPipe's 52 ARKit scores per frame (the blendshape network, ~0.7 ms a frame)
     arkit: bool = True
+    #: the starting rig: "arkit" (the ARKit template adapted to the person, the paper's generator adding
+    #: correctives on top) or "none" (the generator alone, from an empty model: the paper's behaviour)
+    rig: str = "arkit"
+    #: how the template reaches the person: "deformation" (Sumner-Popovic) or "similarity"
+    rig_transfer: str = "deformation"
+    #: the rig's zero is a relaxed mouth: the lower-face expression that MediaPipe reads on the neutral
+    #: frames (a take that starts smiling) is taken out of the neutral (Capture._relaxed)
+    relax_neutral: bool = True
+    #: the fit's pull of the named shapes toward MediaPipe's scores, taken relative to the neutral
+    #: (GenerationSettings.score_prior; 1: as strong as each shape's own geometry, the value that gave
+    #: the rig's channels their meaning on every clip in benchmarks/arkit_rig.py; 0: geometry alone)
+    score_prior: float = 1.0
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
-                                  groups=self.groups, max_shapes=self.max_shapes)
+                                  groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior)
+
+    def __post_init__(self) -> None:
+        if self.rig not in RIGS:
+            raise ValueError(f"rig: expected one of {RIGS}, got {self.rig!r}")
+        from .blendshapes.adapt import TRANSFERS
+
+        if self.rig_transfer not in TRANSFERS:
+            raise ValueError(f"rig_transfer: expected one of {TRANSFERS}, got {self.rig_transfer!r}")
+        if not self.score_prior >= 0:
+            raise ValueError(f"score_prior: expected >= 0, got {self.score_prior}")
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -145,6 +179,9 @@ class Capture:
         self.geometry: FaceGeometry | None = None
         self.generator: AutoGenerator | None = None
         self.eyes: EyeModel | None = None
+        self.gaze_rest: NDArray[np.float64] | None = None  # the neutral's gaze (2, 2) rad: eyeLook's zero
+        self.arkit_rest: NDArray[np.float64] | None = None  # MediaPipe's scores on the neutral (52,): their zero
+        self._open_gaze: NDArray[np.float64] | None = None  # each eye's gaze when it was last open
         self.neutral_frames = np.zeros(0, np.int64)
         # (row, image landmarks, t, mouth texture) of the frames before the neutral
         self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
@@ -204,11 +241,63 @@ class Capture:
         self.generator.added_at = [int(i) for i in s.added_at]
         if s.eye_centres is not None and np.isfinite(s.eye_centres).all():
             self.eyes = EyeModel(np.asarray(s.eye_centres, np.float64))
+        if s.gaze_rest is not None:
+            self.gaze_rest = np.asarray(s.gaze_rest, np.float64)
+        if s.arkit_rest is not None:
+            self.arkit_rest = np.asarray(s.arkit_rest, np.float64)
         if s.landmarks is not None:
             self._landmarks = list(s.landmarks)
 
-    def _start_generator(self, model: BlendshapeModel) -> None:
-        self.generator = AutoGenerator(model, self.settings.generation())
+    def _new_model(self, neutral: NDArray[np.float64]) -> tuple[BlendshapeModel, dict]:
+        """The starting model on ``neutral`` (468, 3) cm: the adapted ARKit rig (and its template
+        prior) or an empty model, by ``settings.rig``."""
+        faces = load_canonical_face().faces
+        if self.settings.rig == "arkit":
+            from .blendshapes.template import arkit_rig
+
+            model, adapted = arkit_rig(neutral, faces, self.settings.groups, self.settings.rig_transfer)
+            return model, dict(zip(model.names, adapted, strict=True))
+        return initial_model(neutral, faces, self.settings.groups), {}
+
+    def _relaxed(self, model: BlendshapeModel, prior: dict) -> tuple[BlendshapeModel, dict]:
+        """The rig with a relaxed mouth as its zero. MediaPipe reads expressions against a relaxed face;
+        where it reads the neutral frames' mouth, jaw, cheeks or nose as expressed (above
+        :data:`RELAX_MIN`), that much of each named shape is taken out of the neutral, so frames with less
+        of it (a take that starts smiling and then talks) are still expressible, and those channels'
+        scores are read as they are rather than relative to the neutral. A channel read near saturation
+        (above :data:`RELAX_MAX`: the demo's smiling photo reads 0.9) stays as captured, since weight 1
+        would leave it no room for more. The eyes and brows keep the person's own rest: MediaPipe's
+        readings of relaxed faces there differ by person (browDown 0.01-0.33, eyeSquint ~0.4 on the
+        shared clips)."""
+        from dataclasses import replace
+
+        from .landmarks.arkit import ARKIT_NAMES
+
+        shift = np.zeros_like(model.neutral)
+        rest = self.arkit_rest.copy()
+        taken = []
+        for name, delta in prior.items():
+            j = ARKIT_NAMES.index(name) if name in ARKIT_NAMES else None
+            if j is None or not name.startswith(RELAXED_PREFIXES) or not RELAX_MIN <= rest[j] <= RELAX_MAX:
+                continue
+            shift += rest[j] * delta
+            rest[j] = 0.0
+            taken.append(f"{name} {self.arkit_rest[j]:.2f}")
+        if not taken:
+            return model, prior
+        log.info("neutral relaxed: %s (MediaPipe's reading of the neutral frames)", ", ".join(taken))
+        self.arkit_rest = rest
+        return replace(model, neutral=model.neutral - shift), prior
+
+    def _start_generator(self, model: BlendshapeModel, prior: dict | None = None) -> None:
+        from .gaze import EYE_LOOK_NAMES
+
+        if prior is None:  # a resumed take: the prior again from the model's own neutral
+            from .blendshapes.template import template_prior
+
+            prior = template_prior(model, self.settings.rig_transfer)
+        driven = tuple(n for n in EYE_LOOK_NAMES if n in prior)  # the gaze sets them, not the mesh
+        self.generator = AutoGenerator(model, self.settings.generation(), prior=prior, driven=driven)
         self.generator.generate = self.settings.generate
         w, h = self.image_size
         if w and h:
@@ -256,42 +345,67 @@ class Capture:
         iris = self.iris_filter.filter(geom.iris[0], t)
         t1 = time.perf_counter()
         st.seconds["geometry"] += t1 - t0
+        if item.arkit is None and self.scorer is not None:
+            item.arkit = self.scorer(item.landmarks)
+        t2 = time.perf_counter()
+        st.seconds["arkit"] += t2 - t1
         if self.generator is None:
             row = self._record(t, True)
             self._pending.append((row, item.landmarks, t, self._texture))
         else:
-            row = self._fit(metric, iris, geom.pose[0], t)
+            row = self._fit(metric, iris, geom.pose[0], t, arkit=item.arkit)
         self._rows.set("tongue_out", row, item.tongue_out)
-        t2 = time.perf_counter()
-        if item.arkit is None and self.scorer is not None:
-            item.arkit = self.scorer(item.landmarks)
-        t3 = time.perf_counter()
-        st.seconds["arkit"] += t3 - t2
         if item.arkit is not None:
             self._rows.set("arkit", row, item.arkit)
         if self.generator is None and self._calibration_ready():
             self._calibrate()
-        st.seconds["fit"] += (t2 - t1) + (time.perf_counter() - t3)
+        st.seconds["fit"] += time.perf_counter() - t2
 
     def _covered(self, texture: float) -> bool:
         """The mouth looks covered (facemorph.occlusion); False when unknown (NaN)."""
         return bool(texture < COVERED_TEXTURE_RATIO * self._texture_ref)
 
+    def named_target(self, arkit: NDArray[np.float32] | None, gaze: NDArray[np.floating] | None) -> dict | None:
+        """A frame's reading of the rig's named shapes (name -> weight): MediaPipe's score for each,
+        and for the eyeLook shapes the gaze (facemorph.gaze.eye_look); None without a rig."""
+        from .gaze import eye_look
+        from .landmarks.arkit import ARKIT_NAMES
+
+        gen = self.generator
+        if gen is None or not gen.prior:
+            return None
+        out: dict[str, float] = {}
+        if arkit is not None and np.isfinite(arkit).all():
+            # MediaPipe reads a face against a generic neutral, the rig against this person's: its
+            # scores are taken relative to what it reads on the neutral, (s - s0) / (1 - s0)
+            rest = self.arkit_rest if self.arkit_rest is not None else np.zeros(len(ARKIT_NAMES))
+            rel = np.clip((np.asarray(arkit, np.float64) - rest) / np.maximum(1.0 - rest, 1e-3), 0.0, 1.0)
+            out.update({n: float(rel[ARKIT_NAMES.index(n)]) for n in gen.prior if n in ARKIT_NAMES})
+        for name in gen.driven:  # set by the gaze alone; unknown without it
+            out.pop(name, None)
+        if gaze is not None and self.gaze_rest is not None:
+            out.update(eye_look(gaze, self.gaze_rest))
+        return out
+
     def _fit(self, metric: NDArray[np.float64], iris: NDArray[np.float64], pose: NDArray[np.float64], t: float,
-             row: int | None = None, texture: float | None = None) -> int:
+             row: int | None = None, texture: float | None = None, arkit: NDArray[np.float32] | None = None) -> int:
         gen = self.generator
         index = len(self._rows) if row is None else row
         covered = self._covered(self._texture if texture is None else texture)
         self.covered_frames += int(covered)
-        res = gen.step(metric, index, grow=not covered)
+        # the first frames of a track come from the detector's box, not the landmarks' own region,
+        # and jump while it settles (~2x the frame-to-frame motion): they are fitted but grow nothing
+        settled = self.filter.samples > TRACK_SETTLE_FRAMES
+        gaze = self._open_eye_gaze(gaze_angles(iris, self.eyes), arkit) if self.eyes is not None else None
+        res = gen.step(metric, index, grow=settled and not covered, named_target=self.named_target(arkit, gaze))
         self.last_metric, self.last_fit, self.last_iris, self.last_pose = metric, res, iris, pose
         if row is None:
             row = self._record(t, True, res, pose)
         else:
             self._rows.set_fit(row, res, pose)
         self._rows.set("signal_mm", row, gen.last_signal_mm)
-        if self.eyes is not None:
-            self._rows.set("gaze", row, gaze_angles(iris, self.eyes))
+        if gaze is not None:
+            self._rows.set("gaze", row, gaze)
         if self.settings.keep_landmarks:
             self._metric_keep[row] = np.asarray(metric, np.float32)
         if self.settings.refit:
@@ -301,22 +415,41 @@ class Capture:
             self._metric_rows.append(row)
         return row
 
+    def _open_eye_gaze(self, gaze: NDArray[np.float64], arkit: NDArray[np.float32] | None) -> NDArray[np.float64]:
+        """The gaze with each closing eye's held at its last open value: under a closing lid the network
+        places the iris by guess (it follows the lid down), so an eye whose blink score passes
+        :data:`BLINK_GATE` keeps the gaze it had."""
+        from .landmarks.arkit import ARKIT_NAMES
+
+        out = np.array(gaze, np.float64)
+        if arkit is None or not np.isfinite(arkit).all():
+            return out
+        if self._open_gaze is None:
+            self._open_gaze = out.copy()
+        for e, side in enumerate(("Left", "Right")):
+            if arkit[ARKIT_NAMES.index(f"eyeBlink{side}")] > BLINK_GATE:
+                out[e] = self._open_gaze[e]
+            else:
+                self._open_gaze[e] = out[e]
+        return out
+
     def _calibrate_eyes(self, iris: NDArray[np.float64], pose: NDArray[np.float64]) -> None:
-        """Eyeball centres from frames where the subject looks at the camera (facemorph.gaze)."""
+        """Eyeball centres from frames where the subject looks at the camera (facemorph.gaze), and the
+        rest gaze there (the eyeLook shapes' zero)."""
         ok = np.isfinite(iris).all(axis=(1, 2))
         if ok.any():
             self.eyes = calibrate_eyes(iris[ok], pose[ok])
+            self.gaze_rest = np.median(gaze_angles(iris[ok], self.eyes), axis=0)
 
     def set_neutral(self, metric: NDArray[np.float64]) -> None:
         """Start over from ``metric`` (468, 3) cm as the neutral: the model's shapes are dropped (the
         studio's "set neutral now"); frames already recorded keep their old weights. The eyes are
         calibrated again from the newest frame (the subject is taken to look at the camera)."""
-        model = initial_model(check_vertices("metric", metric, NUM_VERTICES), load_canonical_face().faces,
-                              self.settings.groups)
+        model, prior = self._new_model(check_vertices("metric", metric, NUM_VERTICES))
         self._neutral_fixed = model.neutral
         self._pending.clear()
         self._texture_ref = self._texture
-        self._start_generator(model)
+        self._start_generator(model, prior)
         if self.last_iris is not None and self.last_pose is not None:
             self._calibrate_eyes(self.last_iris[None], self.last_pose[None])
         self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
@@ -356,13 +489,20 @@ class Capture:
             used = np.array([self._pending[i][0] for i in used_local], np.int64)
         self.neutral_frames = used
         rows = np.array([p[0] for p in self._pending])
+        if self.arkit_rest is None:  # MediaPipe's reading of the neutral frames: its scores' zero
+            scores = self._rows.get("arkit", used if len(used) else rows)
+            ok = np.isfinite(scores).all(axis=1)
+            if ok.any():
+                self.arkit_rest = np.median(scores[ok], axis=0).astype(np.float64)
         texture = np.array([p[3] for p in self._pending], np.float64)
         of_neutral = np.isin(rows, used)
         tex = texture[of_neutral] if of_neutral.any() else texture
         self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
         log.info("neutral set from %d frame(s)", max(len(used), 1))
-        model = initial_model(np.asarray(neutral, np.float64), load_canonical_face().faces, self.settings.groups)
-        self._start_generator(model)
+        model, prior = self._new_model(np.asarray(neutral, np.float64))
+        if self.settings.relax_neutral and prior and self.arkit_rest is not None and self._neutral_fixed is None:
+            model, prior = self._relaxed(model, prior)
+        self._start_generator(model, prior)
         # refine the geometry against the user's own neutral, calibrate the eyes on the neutral frames
         # (a resumed take keeps its eyes), and fit the buffered frames
         geom = self.geometry.solve_sequence(lm)
@@ -373,7 +513,9 @@ class Capture:
         self.iris_filter.reset()
         for (row, _, t, tex_i), metric, iris, pose in zip(self._pending, geom.metric, geom.iris, geom.pose,
                                                            strict=True):
-            self._fit(self.filter.filter(metric, t), self.iris_filter.filter(iris, t), pose, t, row, tex_i)
+            arkit = self._rows.get("arkit", row)
+            self._fit(self.filter.filter(metric, t), self.iris_filter.filter(iris, t), pose, t, row, tex_i,
+                      arkit if np.isfinite(arkit).all() else None)
         self._pending.clear()
 
     # --- the end ----------------------------------------------------------------------------------
@@ -393,10 +535,25 @@ class Capture:
             rows = np.asarray(self._metric_rows)
             done = 0
             for block in self._store.blocks():
-                fit = solver.fit_many(block.astype(np.float64))  # vectorised, warm-started frame to frame
+                targets = self._row_targets(rows[done : done + len(block)])
+                fit = solver.fit_many(block.astype(np.float64), targets)  # vectorised, warm-started
                 for j, row in enumerate(rows[done : done + len(block)]):
                     self._rows.set_fit(int(row), fit.row(j), self._rows.get("pose", int(row)))
                 done += len(block)
+
+    def _row_targets(self, rows: NDArray[np.int64]) -> NDArray[np.float64] | None:
+        """(len(rows), k) the recorded frames' named targets, in the model's shape order (the refit
+        pulls as the online fit did)."""
+        gen = self.generator
+        if gen is None or not gen.prior:
+            return None
+        arkit, gaze = self._rows.get("arkit", rows), self._rows.get("gaze", rows)
+        out = np.full((len(rows), gen.model.n_shapes), np.nan)
+        for i in range(len(rows)):
+            t = gen.targets(self.named_target(arkit[i], gaze[i]))
+            if t is not None:
+                out[i] = t
+        return out
 
     def session(self) -> Session:
         """The session as it stands (used for autosaves and at the end)."""
@@ -438,7 +595,8 @@ class Capture:
             landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_LANDMARKS, 3)
             if self.settings.keep_landmarks and len(self._landmarks) == t else None,
             metric=metric, signal_mm=r["signal_mm"], arkit=r["arkit"], tongue_out=r["tongue_out"],
-            gaze=r["gaze"], eye_centres=self.eyes.centres if self.eyes is not None else None)
+            gaze=r["gaze"], eye_centres=self.eyes.centres if self.eyes is not None else None,
+            gaze_rest=self.gaze_rest, arkit_rest=self.arkit_rest)
 
     def close(self) -> None:
         if self._store is not None:
@@ -596,9 +754,10 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
                       stop: threading.Event | None = None, on_frame: Callable[[Capture], None] | None = None,
                       input_name: str = "landmarks", **overrides: Any) -> Session:
     """The capture after the landmark stage: geometry, filter, gaze, fitting and generation on a stream
-    of ``(timestamp_s, image_landmarks (478, 3) or (468, 3))`` (NaN rows where there is no face; 468
-    points have no gaze), from a landmarks file or :func:`facemorph.synthetic.landmark_stream`.
-    Autosaves and refits like :func:`capture`; there are no ARKit scores (no landmark network ran)."""
+    of ``(timestamp_s, image_landmarks (478, 3) or (468, 3))`` or ``(timestamp_s, image_landmarks,
+    arkit (52,))`` (NaN rows where there is no face; 468 points have no gaze), from a landmarks file
+    (``facemorph landmarks`` writes both) or :func:`facemorph.synthetic.landmark_stream`. Autosaves
+    and refits like :func:`capture`; without the third item there are no ARKit scores."""
     settings = _with_overrides(settings, overrides)
     w, h = (int(image_size[0]), int(image_size[1]))
     if w < 1 or h < 1:
@@ -609,8 +768,10 @@ def capture_landmarks(stream: Iterable[tuple[float, NDArray[np.floating]]], imag
     shape_only = np.empty((h, w, 3), np.uint8)  # Capture reads only the image's size
     last_save = time.monotonic()
     t_start = time.perf_counter()
-    for i, (t, lm) in enumerate(stream):
-        cap.process(LandmarkPacket(Frame(shape_only, float(t), i), _as_478(lm)))
+    for i, item in enumerate(stream):
+        t, lm = item[0], item[1]
+        arkit = np.asarray(item[2], np.float32) if len(item) > 2 else None
+        cap.process(LandmarkPacket(Frame(shape_only, float(t), i), _as_478(lm), arkit=arkit))
         if on_frame is not None:
             on_frame(cap)
         if output is not None and time.monotonic() - last_save > settings.autosave_s:

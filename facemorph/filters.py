@@ -35,7 +35,7 @@ class OneEuroFilter:
     """Stateful One-Euro filter on arrays of any fixed shape.
 
     ``filter(x, t)`` takes the value and its timestamp in seconds and returns the filtered value.
-    ``enabled=False`` passes values through.
+    ``enabled=False`` passes values through. ``samples`` counts the values since the last reset.
     """
 
     min_cutoff: float = DEFAULT_MIN_CUTOFF_HZ
@@ -53,16 +53,20 @@ class OneEuroFilter:
         self._x: NDArray[np.float64] | None = None
         self._dx: NDArray[np.float64] | None = None
         self._t = 0.0
+        self.samples = 0
 
     def filter(self, x: NDArray[np.floating], t: float) -> NDArray[np.float64]:
         x = np.asarray(x, np.float64)
         if not self.enabled:
+            self.samples += 1
             return x
         if self._x is None or not np.all(np.isfinite(x)):
             self.reset()
             if np.all(np.isfinite(x)):
                 self._x, self._dx, self._t = x.copy(), np.zeros_like(x), t
+                self.samples = 1
             return x
+        self.samples += 1
         dt = t - self._t
         if dt <= 0:
             dt = 1.0 / 30.0  # repeated or missing timestamps: assume a nominal rate

@@ -153,3 +153,31 @@ def iris_points_for_gaze(eyes: EyeModel, gaze: NDArray[np.floating],
     for e, name in enumerate(EYES):
         out[:, IRIS_ROWS[name]] = pts[:, e]
     return out
+
+
+#: Gaze angles at which ARKit's eyeLook weights reach 1 (radians, from the rest gaze): fitted once to
+#: MediaPipe FaceLandmarker's scores on the shared clips (out 33, in 46, up 33, down 28 degrees) and
+#: rounded to one horizontal and one vertical value.
+EYE_LOOK_FULL_YAW = np.radians(35.0)
+EYE_LOOK_FULL_PITCH = np.radians(30.0)
+#: The eyeLook names of each eye, in facemorph.gaze's eye order.
+EYE_LOOK_NAMES = tuple(f"eyeLook{d}{side}" for side in ("Left", "Right") for d in ("Out", "In", "Up", "Down"))
+
+
+def eye_look(gaze: NDArray[np.floating], rest: NDArray[np.floating]) -> dict[str, float]:
+    """ARKit's eight eyeLook weights in [0, 1] from one frame's gaze (2, 2) radians, relative to the
+    ``rest`` gaze (2, 2) (the neutral's, looking at the camera): for each eye, ``Out`` is a turn
+    toward its own side (the left eye's +x, the right eye's -x), ``In`` toward the nose, ``Up`` and
+    ``Down`` the pitch; full at :data:`EYE_LOOK_FULL_YAW` and :data:`EYE_LOOK_FULL_PITCH`. NaN gaze
+    gives an empty reading."""
+    g = np.asarray(gaze, np.float64) - np.asarray(rest, np.float64)
+    if g.shape != (2, 2) or not np.isfinite(g).all():
+        return {}
+    out: dict[str, float] = {}
+    for e, side in enumerate(("Left", "Right")):
+        outward = g[e, 0] if side == "Left" else -g[e, 0]
+        values = {"Out": outward / EYE_LOOK_FULL_YAW, "In": -outward / EYE_LOOK_FULL_YAW,
+                  "Up": -g[e, 1] / EYE_LOOK_FULL_PITCH, "Down": g[e, 1] / EYE_LOOK_FULL_PITCH}
+        for d, v in values.items():
+            out[f"eyeLook{d}{side}"] = float(np.clip(v, 0.0, 1.0))
+    return out

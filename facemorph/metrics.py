@@ -12,6 +12,18 @@ from numpy.typing import NDArray
 from .validation import as_array
 
 
+def rms_mm(actual: NDArray[np.floating], expected: NDArray[np.floating]) -> NDArray[np.float64] | float:
+    """Root-mean-square vertex distance, mm, of ``actual`` against ``expected`` (cm): (T,) for
+    (T, n, 3) meshes, a float for (n, 3)."""
+    a = as_array("actual", actual, np.float64)
+    b = as_array("expected", expected, np.float64)
+    if a.shape != b.shape or a.ndim not in (2, 3) or a.shape[-1] != 3:
+        raise ValueError(f"actual, expected: expected two (n, 3) or (T, n, 3) meshes of one shape, got "
+                         f"{a.shape} and {b.shape}")
+    e = 10.0 * np.sqrt(((a - b) ** 2).sum(axis=-1).mean(axis=-1))
+    return float(e) if a.ndim == 2 else e
+
+
 def _image_landmarks(name: str, landmarks, min_points: int = 468) -> NDArray[np.float64]:
     lm = as_array(name, landmarks, np.float64)
     if lm.ndim == 2:

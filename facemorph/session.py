@@ -34,6 +34,9 @@ key                    shape, dtype                meaning
                                                    (yaw, pitch) in radians in the face frame
                                                    (facemorph.gaze); NaN where no face or no iris
 ``eye_centres``        (2, 3) float64              optional: eyeball centres, cm, face frame
+``gaze_rest``          (2, 2) float64              optional: the neutral's gaze (rad), the eyeLook
+                                                   shapes' zero
+``arkit_rest``         (52,) float64               optional: MediaPipe's scores on the neutral
 =====================  ==========================  ==============================================
 """
 
@@ -83,6 +86,8 @@ class Session:
     tongue_out: NDArray[np.float32] | None = None
     gaze: NDArray[np.float32] | None = None
     eye_centres: NDArray[np.float64] | None = None
+    gaze_rest: NDArray[np.float64] | None = None
+    arkit_rest: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         t = len(self.timestamps)
@@ -104,6 +109,10 @@ class Session:
             raise ValueError(f"landmarks: expected shape ({t}, 478, 3), got {np.shape(self.landmarks)}")
         if self.eye_centres is not None and np.shape(self.eye_centres) != (2, 3):
             raise ValueError(f"eye_centres: expected shape (2, 3), got {np.shape(self.eye_centres)}")
+        if self.gaze_rest is not None and np.shape(self.gaze_rest) != (2, 2):
+            raise ValueError(f"gaze_rest: expected shape (2, 2), got {np.shape(self.gaze_rest)}")
+        if self.arkit_rest is not None and np.shape(self.arkit_rest) != (52,):
+            raise ValueError(f"arkit_rest: expected shape (52,), got {np.shape(self.arkit_rest)}")
         w = np.asarray(self.weights)
         ok = np.isfinite(w)
         if ok.any() and (w[ok].min() < 0 or w[ok].max() > 1):
@@ -144,6 +153,10 @@ class Session:
             out["arkit_names"] = np.array(ARKIT_NAMES, dtype=np.str_)
         if self.eye_centres is not None:
             out["eye_centres"] = np.asarray(self.eye_centres, np.float64)
+        if self.gaze_rest is not None:
+            out["gaze_rest"] = np.asarray(self.gaze_rest, np.float64)
+        if self.arkit_rest is not None:
+            out["arkit_rest"] = np.asarray(self.arkit_rest, np.float64)
         return out
 
     def save(self, path: str | Path) -> Path:
@@ -183,7 +196,8 @@ class Session:
                        settings=settings, provenance=provenance,
                        image_size=tuple(int(x) for x in data.get("image_size", np.zeros(2, np.int64))),
                        landmarks=data.get("landmarks"), metric=data.get("metric"),
-                       eye_centres=data.get("eye_centres"),
+                       eye_centres=data.get("eye_centres"), gaze_rest=data.get("gaze_rest"),
+                       arkit_rest=data.get("arkit_rest"),
                        **{name: data.get(name) for name in OPTIONAL_PER_FRAME})
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None

@@ -47,22 +47,35 @@ def _best_correlations(truth: np.ndarray, weights: np.ndarray) -> tuple[np.ndarr
     return np.array(single), np.array(multiple)
 
 
+#: The rig issue's bound: each known field of the demo is followed by its named ARKit channel.
+NAMED_CHANNEL_R = 0.8
+DEMO_CHANNELS = {"jaw_open": ("jawOpen",), "smile": ("mouthSmileLeft", "mouthSmileRight"),
+                 "brow_raise": ("browInnerUp", "browOuterUpLeft", "browOuterUpRight"),
+                 "blink": ("eyeBlinkLeft", "eyeBlinkRight")}
+
+
 def test_demo_capture_finds_neutral_and_follows_the_fields(demo_clip, demo_session):
+    from facemorph.blendshapes.template import load_arkit_template
+
     _, clip = demo_clip
     session, _ = demo_session
     assert session.found.all()
     assert len(session.neutral_frames) > 0 and session.neutral_frames.max() < 60  # from the neutral start
-    assert 3 <= session.model.n_shapes <= 60
-    # shapes are created where the expressions are, not during the neutral start
-    assert any(60 <= a < len(clip.weights) for a in session.added_at)
-    single, multiple = _best_correlations(clip.weights, session.weights)
-    # jaw opening is followed by one shape; every field by the model as a whole (README: the
-    # synthetic blink barely moves the network's lid landmarks, which limits its single-shape score)
-    assert single[0] >= 0.75, single
-    assert single.min() >= 0.5, single
-    assert multiple[[0, 2]].min() >= 0.9 and multiple.min() >= 0.75, multiple
+    names = session.model.names
+    named = list(load_arkit_template().names)
+    assert names[: len(named)] == named  # the personal ARKit rig, in the template's order
+    correctives = names[len(named) :]
+    assert all(n.startswith("corrective_") for n in correctives) and len(correctives) <= 60
+    # correctives are created where the expressions are, not during the neutral start
+    assert all(a >= 30 for a in session.added_at)
+    for j, field in enumerate(clip.names):
+        best = max(np.corrcoef(clip.weights[:, j], session.weights[:, names.index(c)])[0, 1]
+                   for c in DEMO_CHANNELS[field])
+        assert best >= NAMED_CHANNEL_R, (field, best)
+    _, multiple = _best_correlations(clip.weights, session.weights)
+    assert multiple.min() >= 0.9, multiple  # and the model as a whole follows every field
     settled = session.rms_mm[90:]
-    assert np.nanmedian(settled) < 1.0  # under the 1 mm threshold once the model settles
+    assert np.nanmedian(settled) < 0.5  # the rig issue's bound on the fit, mm
 
 
 def test_session_round_trip(demo_session, tmp_path):

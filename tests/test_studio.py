@@ -105,31 +105,33 @@ def test_engine_capture_commands(tmp_path):
         _wait(lambda: eng.current_model() is not None and eng.latest() is not None and eng.latest().model is not None,
               120)
         eng.pause()
-        assert eng.current_model().n_shapes == 0  # generation off: no shape appeared by itself
+        rig = eng.current_model().n_shapes
+        assert rig == 51  # the ARKit rig; generation off: no corrective appeared by itself
         eng.command("threshold", 0.5)
-        eng.command("add_shape", None)  # one per group (three groups)
+        eng.command("add_shape", None)  # one per correctives' group (three groups)
         eng.step()
-        _wait(lambda: eng.current_model().n_shapes == 3)
+        _wait(lambda: eng.current_model().n_shapes == rig + 3)
         assert eng._cap.settings.threshold_mm == 0.5 and eng._cap.generator.settings.threshold_mm == 0.5
-        eng.command("delete", 0)
+        eng.command("delete", rig)
         eng.step()
-        _wait(lambda: eng.current_model().n_shapes == 2)
+        _wait(lambda: eng.current_model().n_shapes == rig + 2)
         eng.command("add_shape", 0)
         eng.command("add_shape", 0)
         eng.step()
-        _wait(lambda: eng.current_model().n_shapes == 4)
-        eng.command("merge", 2, 3)  # two shapes of group 0 become one
-        eng.command("merge", 0, 1)  # different groups: refused, logged
+        _wait(lambda: eng.current_model().n_shapes == rig + 4)
+        eng.command("merge", rig + 2, rig + 3)  # two shapes of group 0 become one
+        eng.command("merge", rig, rig + 1)  # different groups: refused, logged
         eng.step()
-        _wait(lambda: eng.current_model().n_shapes == 3)
-        assert "+" in eng.current_model().names[2]
+        _wait(lambda: eng.current_model().n_shapes == rig + 3)
+        assert "+" in eng.current_model().names[rig + 2]
         eng.command("paint", 0, np.arange(10), 1.0)
         eng.step()
         _wait(lambda: np.allclose(eng.current_model().group_weights[0, :10], 1.0))
-        assert np.allclose(eng.current_model().group_weights.sum(axis=0), 1.0)
+        gw = eng.current_model().group_weights
+        assert np.allclose(gw[:-1].sum(axis=0), 1.0) and np.allclose(gw[-1], 1.0)  # the rig's group stays whole
         eng.command("set_neutral")
         eng.step()
-        _wait(lambda: eng.current_model().n_shapes == 0)
+        _wait(lambda: eng.current_model().n_shapes == rig)
     finally:
         eng.stop()
     assert eng.error is None

@@ -47,6 +47,13 @@ REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
 #: Usage (exponential moving average of a shape's weight) below which a shape may be pruned.
 PRUNE_USAGE = 0.01
+#: The refinement's pull of a named (template) shape toward its adapted template, relative to
+#: trace(A^T A) / k: an unexercised shape stays at its template, a shape that frames use becomes this
+#: person's (a prior with the weight of ~5% of the reservoir's frames).
+PRIOR_REL = 0.05
+#: A named shape driven by a measurement (the eyeLook shapes, from the gaze) is pulled to its target
+#: this hard, relative to the shape's own Gram diagonal: the fit then takes the measurement as is.
+DRIVEN_REL = 1e3
 #: Time constant of the usage average, in frames (~10 s at 30 fps).
 USAGE_FRAMES = 300.0
 
@@ -70,6 +77,11 @@ class GenerationSettings:
     refine_every: int = 300
     buffer_frames: int = 600
     seed: int = 0
+    #: the refinement's pull of named shapes toward their template (PRIOR_REL)
+    prior_weight: float = PRIOR_REL
+    #: the fit's pull of named shapes toward a per-frame reading (MediaPipe's scores), relative to
+    #: each shape's own Gram diagonal (0: off)
+    score_prior: float = 0.0
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -129,13 +141,22 @@ class AutoGenerator:
         :class:`GenerationSettings`.
     vertex_weights
         (n,) per-vertex fit weighting M; default uniform.
+    prior
+        Named shapes: name -> adapted template delta (n, 3) cm (:func:`.template.arkit_rig`). Named
+        shapes are refined toward their template, never pruned or extended, and pulled in the fit
+        toward the per-frame ``target`` of :meth:`step`; the generated shapes are correctives.
+    driven
+        Names of named shapes whose weight a measurement sets (their ``target``, held hard).
     """
 
     def __init__(self, model: BlendshapeModel, settings: GenerationSettings | None = None,
-                 vertex_weights: NDArray[np.float64] | None = None) -> None:
+                 vertex_weights: NDArray[np.float64] | None = None,
+                 prior: dict[str, NDArray[np.float64]] | None = None, driven: tuple[str, ...] = ()) -> None:
         self.settings = settings or GenerationSettings()
         self.model = model
-        self.solver = BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt)
+        self.prior = dict(prior or {})
+        self.driven = tuple(driven)
+        self.solver = self._make_solver(model, vertex_weights)
         s = self.settings
         self.smoother = (LaplacianSmoother(model.neutral, model.faces, s.smoothing)
                          if s.policy == "default" and s.smoothing > 0 and len(model.faces) else None)
@@ -143,9 +164,13 @@ class AutoGenerator:
         self.usage = np.zeros(model.n_shapes)
         self.added_at: list[int] = []
         self.generate = True
-        self._counter = model.n_shapes
+        self._counter = model.n_shapes - sum(n in self.prior for n in model.names)  # generated so far
         # reservoir of past frames (uniform sample, bounded memory) for refining the shapes
         self._buffer = np.zeros((self.settings.buffer_frames, model.n_vertices, 3))
+        # each remembered frame's targets for the named shapes, by name (the refinement's weight fits
+        # pull toward them as the online fit did)
+        self._target_names = list(self.prior)
+        self._buffer_targets = np.full((self.settings.buffer_frames, len(self._target_names)), np.nan)
         self._buffered = 0
         self._seen = 0
         self._rng = np.random.default_rng(self.settings.seed)
@@ -157,13 +182,35 @@ class AutoGenerator:
 
     # --- shapes -----------------------------------------------------------------------------------
 
+    def _make_solver(self, model: BlendshapeModel, vertex_weights) -> BoundedSolver:
+        """A solver for ``model`` with the named shapes' pulls toward their targets."""
+        eff = model.effective_deltas().reshape(model.n_shapes, 3 * model.n_vertices)
+        diag = np.einsum("ij,ij->i", eff, eff)
+        ridge = np.zeros(model.n_shapes)
+        for j, name in enumerate(model.names):
+            if name in self.driven:
+                ridge[j] = DRIVEN_REL * diag[j]
+            elif name in self.prior:
+                ridge[j] = self.settings.score_prior * diag[j]
+        return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge)
+
+    def named(self) -> NDArray[np.bool_]:
+        """(k,) which shapes are named (template) shapes."""
+        return np.array([n in self.prior for n in self.model.names], bool)
+
+    def targets(self, named_target: dict[str, float] | None) -> NDArray[np.float64] | None:
+        """(k,) the fit's per-shape targets from a name -> value reading (NaN where none)."""
+        if not named_target:
+            return None
+        return np.array([named_target.get(n, np.nan) for n in self.model.names], np.float64)
+
     def _install(self, model: BlendshapeModel) -> None:
         k = self.model.n_shapes
         if model.n_shapes > k and np.array_equal(model.deltas[:k], self.model.deltas):
-            self.solver.add_shape(model)
+            self.solver.add_shape(model)  # new shapes are correctives: no pull
         else:
             prev = self.solver.prev
-            self.solver = BoundedSolver(model, self.solver.mass, l2=self.settings.l2, lt=self.settings.lt)
+            self.solver = self._make_solver(model, self.solver.mass)
             self.solver.prev = prev[: model.n_shapes] if len(prev) >= model.n_shapes else np.zeros(model.n_shapes)
         self.usage = np.concatenate([self.usage, np.full(model.n_shapes - len(self.usage), 1.0)])[: model.n_shapes]
         self.model = model
@@ -171,7 +218,9 @@ class AutoGenerator:
     def add_shape(self, delta: NDArray[np.float64], group: int, name: str | None = None) -> None:
         """Add one shape (raw delta, cm) to the model, as is."""
         self._counter += 1
-        name = name or f"shape{self._counter:03d}_{self.model.group_names[group]}"
+        if name is None:
+            name = (f"corrective_{self._counter:03d}" if self.prior
+                    else f"shape{self._counter:03d}_{self.model.group_names[group]}")
         self._install(self.model.with_shape(delta, name, group))
 
     def remove_shapes(self, indices) -> None:
@@ -183,7 +232,7 @@ class AutoGenerator:
         keep[idx] = False
         prev = self.solver.prev[keep] if len(self.solver.prev) == len(keep) else np.zeros(int(keep.sum()))
         self.model = self.model.without_shapes(idx)
-        self.solver = BoundedSolver(self.model, self.solver.mass, l2=self.settings.l2, lt=self.settings.lt)
+        self.solver = self._make_solver(self.model, self.solver.mass)
         self.solver.prev = prev
         self.usage = self.usage[keep]
 
@@ -215,9 +264,12 @@ class AutoGenerator:
         idx = np.unique(np.asarray(vertices, np.int64))
         if len(idx) and (idx.min() < 0 or idx.max() >= self.model.n_vertices):
             raise ValueError(f"vertices: expected indices in [0, {self.model.n_vertices})")
-        if g == 1 or not len(idx):
+        if group not in self._generation_groups():
+            raise ValueError(f"group: {self.model.group_names[group]!r} is the template rig's own group (every "
+                             "vertex, weight 1); paint one of the correctives' groups")
+        others = [h for h in self._generation_groups() if h != group]  # a rig's own group stays whole
+        if not others or not len(idx):
             return
-        others = [h for h in range(g) if h != group]
         rest = w[others][:, idx].sum(axis=0)
         share = np.where(rest > 0, w[others][:, idx] / np.maximum(rest, 1e-300), 1.0 / len(others))
         w[group, idx] = value
@@ -226,7 +278,7 @@ class AutoGenerator:
 
     def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None) -> int:
         """Manual add: the frame's full delta for one group (or every group); returns shapes added."""
-        groups = range(len(self.model.group_weights)) if group is None else [group]
+        groups = self._generation_groups() if group is None else [group]
         raw = check_vertices("frame", frame, self.model.n_vertices) - self.model.neutral
         for g in groups:
             self.add_shape(self._process(raw, frame), g)
@@ -253,11 +305,25 @@ class AutoGenerator:
         r = v - proj
         return float(np.sqrt(max(r @ (m3 * r), 0.0) / norm2))
 
+    def _generation_groups(self) -> list[int]:
+        """The vertex groups that generated shapes go in: all but a template rig's own group."""
+        from .template import rig_group
+
+        rig = rig_group(self.model)
+        return [g for g in range(len(self.model.group_weights)) if g != rig]
+
+    def n_generated(self) -> int:
+        """Shapes the generator made (all of them without a template rig; the correctives with one)."""
+        return int((~self.named()).sum())
+
     def _make_room(self) -> bool:
-        if self.model.n_shapes < self.settings.max_shapes:
+        """``max_shapes`` caps the generated shapes: the least-used one is pruned to make room (a
+        named shape never is)."""
+        if self.n_generated() < self.settings.max_shapes:
             return True
-        j = int(np.argmin(self.usage))
-        if self.usage[j] > PRUNE_USAGE:
+        usage = np.where(self.named(), np.inf, self.usage)
+        j = int(np.argmin(usage))
+        if usage[j] > PRUNE_USAGE:
             return False
         log.info("pruning %s (usage %.4f) to make room", self.model.names[j], self.usage[j])
         self._install(self.model.without_shapes([j]))
@@ -265,53 +331,84 @@ class AutoGenerator:
 
     # --- the loop ---------------------------------------------------------------------------------
 
-    def _remember(self, frame: NDArray[np.float64]) -> None:
+    def _remember(self, frame: NDArray[np.float64], named_target: dict[str, float] | None = None) -> None:
         size = len(self._buffer)
         self._seen += 1
         if self._buffered < size:
-            self._buffer[self._buffered] = frame
+            j = self._buffered
             self._buffered += 1
         else:
             j = int(self._rng.integers(0, self._seen))
-            if j < size:
-                self._buffer[j] = frame
+            if j >= size:
+                return
+        self._buffer[j] = frame
+        if self._target_names:
+            nt = named_target or {}
+            self._buffer_targets[j] = [nt.get(n, np.nan) for n in self._target_names]
+
+    def _buffer_target_rows(self) -> NDArray[np.float64] | None:
+        """(b, k) the remembered frames' targets in the model's shape order (NaN where none)."""
+        if not self._target_names:
+            return None
+        col = {n: i for i, n in enumerate(self._target_names)}
+        out = np.full((self._buffered, self.model.n_shapes), np.nan)
+        for j, name in enumerate(self.model.names):
+            if name in col:
+                out[:, j] = self._buffer_targets[: self._buffered, col[name]]
+        return out
 
     def refine(self, iterations: int = 1) -> None:
         """Re-estimate every shape from the remembered frames: alternate bounded weight fits and
         per-vertex least squares for the deltas (each vertex's k x k system, batched), with a ridge
-        toward the current shapes where a vertex constrains them weakly."""
+        toward the current shapes where a vertex constrains them weakly, and, for named shapes, a
+        pull toward their adapted template (``prior_weight``): smile stays smile, and becomes this
+        person's smile."""
         if self.model.n_shapes == 0 or self._buffered < 2 * self.model.n_shapes:
             return
         x = self._buffer[: self._buffered] - self.model.neutral
+        targets = self._buffer_target_rows()
         for _ in range(iterations):
-            a = self.solver.solve_many(x + self.model.neutral, chain=False)  # each frame on its own
+            a = self.solver.solve_many(x + self.model.neutral, chain=False, targets=targets)  # each on its own
             ata = a.T @ a
             atx = np.einsum("tk,tnc->knc", a, x)
             wv = self.model.group_weights[self.model.shape_group].T  # (n, k): shape j's weight at vertex v
             k = self.model.n_shapes
-            ridge = REFINE_RIDGE * np.trace(ata) / k + 1e-12
-            g = wv[:, :, None] * wv[:, None, :] * ata + ridge * np.eye(k)
-            rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge * self.model.deltas.transpose(1, 0, 2)
+            scale = np.trace(ata) / k + 1e-12
+            ridge = np.full(k, REFINE_RIDGE * scale)
+            anchor = self.model.deltas.copy()
+            for j, name in enumerate(self.model.names):
+                if name in self.prior:
+                    ridge[j] = max(self.settings.prior_weight * scale, 1e-12)
+                    anchor[j] = self.prior[name]
+            g = wv[:, :, None] * wv[:, None, :] * ata + np.diag(ridge)
+            rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge[None, :, None] * anchor.transpose(1, 0, 2)
             deltas = np.linalg.solve(g, rhs).transpose(1, 0, 2)
             prev = self.solver.prev
             self._install(self.model.with_deltas(deltas))
             self.solver.prev = prev
         self.refinements += 1
 
-    def step(self, frame: NDArray[np.float64], index: int = -1, grow: bool = True) -> FitResult:
+    def step(self, frame: NDArray[np.float64], index: int = -1, grow: bool = True,
+             named_target: dict[str, float] | None = None) -> FitResult:
         """Fit one frame (n, 3) cm; grow the model if the policy says so (and ``grow``: False for a
-        frame known to be unreliable, e.g. a covered mouth); return the final fit."""
-        res = self.solver.fit(frame)
+        frame known to be unreliable, e.g. a covered mouth); return the final fit. ``named_target``:
+        this frame's reading of named shapes (name -> weight), which their pulls aim at."""
+        target = self.targets(named_target)
+        res = self.solver.fit(frame, target=target)
         s = self.settings
         if self.generate and grow and res.rms_mm <= s.max_plausible_mm:
-            self._remember(frame)
-            added = self._grow(frame, res)
-            if added:
+            self._remember(frame, named_target)
+            # growth looks at what the shapes cannot explain geometrically: the fit without the pulls
+            # toward the reading (a corrective must not learn to undo the prior)
+            geometric = res if target is None else self.solver.fit_geometric(frame)
+            changed = self._grow(frame, geometric)
+            if changed:
                 self.added_at.append(index)
-                res = self.solver.fit(frame)
             if s.policy == "default" and s.refine_every and self._seen % s.refine_every == 0:
                 self.refine()
-                res = self.solver.fit(frame)
+                changed = True
+            if changed:
+                res = self.solver.fit(frame, target=self.targets(named_target))
         if self.model.n_shapes:
             decay = 1.0 / USAGE_FRAMES
             self.usage = (1 - decay) * self.usage + decay * res.weights
@@ -327,8 +424,8 @@ class AutoGenerator:
                 return 0
             raw = frame - self.model.neutral
             n = 0
-            for g in range(len(gw)):
-                if self.model.n_shapes >= s.max_shapes:
+            for g in self._generation_groups():
+                if self.n_generated() >= s.max_shapes:
                     break
                 self.add_shape(raw, g)
                 n += 1
@@ -338,6 +435,7 @@ class AutoGenerator:
         missed = self._process(res.residual, frame)
         e2 = (missed**2).sum(axis=1)
         signal_mm = 10.0 * np.sqrt((gw @ e2) / np.maximum(gw.sum(axis=1), 1e-300))
+        signal_mm[~np.isin(np.arange(len(gw)), self._generation_groups())] = 0.0  # not the rig's group
         self.last_signal_mm = float(signal_mm.max())
         over = np.flatnonzero(signal_mm > s.threshold_mm)
         if s.tolerance_sse is not None and res.sse_cm2 <= s.tolerance_sse:
@@ -368,7 +466,7 @@ class AutoGenerator:
         sg = self.model.shape_group
         w = np.zeros(len(sg))
         w[: min(len(weights), len(sg))] = weights[: len(sg)]  # shapes added this frame: weight 0
-        sat = np.flatnonzero((sg == g) & (w >= 1.0 - SATURATED))
+        sat = np.flatnonzero((sg == g) & (w >= 1.0 - SATURATED) & ~self.named())  # named shapes keep meaning
         if not len(sat):
             return False
         m3 = self.solver._m3

@@ -2,7 +2,10 @@
 
 Per frame, with ``A`` the (3n, k) matrix of effective deltas and ``M`` per-vertex weights:
 
-    a = argmin ||F - S(a)||^2_M + l2 ||a||^2 + lt ||a - a_prev||^2,   0 <= a <= 1
+    a = argmin ||F - S(a)||^2_M + l2 ||a||^2 + lt ||a - a_prev||^2 + sum_j r_j (a_j - p_j)^2,   0 <= a <= 1
+
+where ``r`` (k,) is an optional per-shape pull toward a per-frame target ``p`` (a prior on the
+weights, e.g. another estimator's reading; 0 by default).
 
 The normal matrix ``H = A^T M A + (l2 + lt) I`` is precomputed once per model (and grown by one
 row and column when a shape is added); each frame solves the box-constrained QP
@@ -175,16 +178,23 @@ class BoundedSolver:
         Ridge weight on ``||a||^2`` (units of cm^2 per unit weight^2).
     lt
         Temporal weight on ``||a - a_prev||^2``.
+    shape_ridge
+        (k,) per-shape weight ``r`` of the pull toward a target (:meth:`solve`'s ``target``; 0 when
+        none is given): cm^2 per unit weight^2, like ``l2``. Default none.
     """
 
     def __init__(self, model: BlendshapeModel, vertex_weights: ArrayLike | None = None,
-                 l2: float = 0.0, lt: float = 0.0) -> None:
+                 l2: float = 0.0, lt: float = 0.0, shape_ridge: ArrayLike | None = None) -> None:
         n = model.n_vertices
         m = np.ones(n) if vertex_weights is None else as_array("vertex_weights", vertex_weights, np.float64)
         if m.shape != (n,) or np.any(m < 0) or not np.any(m > 0):
             raise ValueError(f"vertex_weights: expected ({n},) non-negative, not all zero, got {m.shape}")
         if l2 < 0 or lt < 0:
             raise ValueError(f"l2, lt: expected >= 0, got {l2}, {lt}")
+        r = np.zeros(model.n_shapes) if shape_ridge is None else as_array("shape_ridge", shape_ridge, np.float64)
+        if r.shape != (model.n_shapes,) or np.any(r < 0) or not np.isfinite(r).all():
+            raise ValueError(f"shape_ridge: expected ({model.n_shapes},) finite >= 0, got shape {r.shape}")
+        self.shape_ridge = r
         self.model = model
         self.l2, self.lt = float(l2), float(lt)
         self.mass = m
@@ -198,6 +208,7 @@ class BoundedSolver:
         self._gram = self._am @ eff.T
         self._h = self._make_hessian()
         self._qp = BoxQP(self._h)
+        self._qp_geometric: BoxQP | None = None  # without the per-shape pulls (fit_geometric)
         self.prev = np.zeros(model.n_shapes)
 
     @property
@@ -225,9 +236,11 @@ class BoundedSolver:
         self._a = np.concatenate([self._a, new])
         self._am = np.concatenate([self._am, new_m])
         self._gram = gram
+        self.shape_ridge = np.concatenate([self.shape_ridge, np.zeros(len(new))])
         self._h = self._make_hessian()
         prev = self._prev
         self._qp = BoxQP(self._h)
+        self._qp_geometric = None
         self.prev = np.concatenate([prev, np.zeros(len(new))])
         self.model = model
 
@@ -238,24 +251,32 @@ class BoundedSolver:
     def _make_hessian(self) -> NDArray[np.float64]:
         k = len(self._gram)
         ridge = GRAM_RIDGE_REL * (np.trace(self._gram) / max(k, 1) + 1e-300)
-        return self._gram + (self.l2 + self.lt + ridge) * np.eye(k)
+        return self._gram + (self.l2 + self.lt + ridge) * np.eye(k) + np.diag(self.shape_ridge)
 
-    def solve(self, frame: NDArray[np.float64], prev: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """Weights (k,) for one frame (n, 3) cm; ``prev`` defaults to the last frame's weights."""
+    def solve(self, frame: NDArray[np.float64], prev: NDArray[np.float64] | None = None,
+              target: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """Weights (k,) for one frame (n, 3) cm; ``prev`` defaults to the last frame's weights;
+        ``target`` (k,) is what ``shape_ridge`` pulls toward (NaN entries: no pull this frame)."""
         c = self._am @ (frame.reshape(-1) - self._neutral)
         if self.lt:
             c += self.lt * (self.prev if prev is None else prev)
+        if target is not None:
+            c += self.shape_ridge * np.nan_to_num(np.asarray(target, np.float64))
         # the previous frame's own final pattern is the warm start, unless a ``prev`` is given
         a = self._qp.solve(c, prev)
         self._prev = a
         return a
 
-    def solve_many(self, frames: NDArray[np.float64], chain: bool = True) -> NDArray[np.float64]:
+    def solve_many(self, frames: NDArray[np.float64], chain: bool = True,
+                   targets: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Weights (T, k) for (T, n, 3) frames in one matrix product: ``chain`` warm-starts each frame
         from the one before (a sequence; the temporal term ``lt`` then links them too), else every
-        frame starts at zero on its own (a set of unrelated frames, as the refinement's reservoir)."""
+        frame starts at zero on its own (a set of unrelated frames, as the refinement's reservoir).
+        ``targets`` (T, k): each frame's target for ``shape_ridge`` (NaN: none)."""
         f = np.asarray(frames, np.float64).reshape(len(frames), -1)
         c = (f - self._neutral) @ self._am.T
+        if targets is not None:
+            c += self.shape_ridge * np.nan_to_num(np.asarray(targets, np.float64))
         if self.k == 0:
             return np.zeros((len(f), 0))
         if self.lt and chain:  # the temporal term needs the previous frame's answer: one at a time
@@ -270,25 +291,40 @@ class BoundedSolver:
             self._prev = out[-1]
         return out
 
-    def fit_many(self, frames: ArrayLike) -> SequenceErrors:
+    def fit_many(self, frames: ArrayLike, targets: NDArray[np.float64] | None = None) -> SequenceErrors:
         """Fit (T, n, 3) frames as a sequence (warm-started frame to frame) and report their errors,
         vectorised: the offline path (refits, held-out fits)."""
         f = np.asarray(frames, np.float64)
         if f.ndim != 3 or f.shape[1:] != (self.model.n_vertices, 3):
             raise ValueError(f"frames: expected (T, {self.model.n_vertices}, 3) cm, got {f.shape}")
-        a = self.solve_many(f)
+        a = self.solve_many(f, targets=targets)
         r = f - (self._neutral + a @ self._a).reshape(f.shape)
         e2 = (r**2).sum(axis=2)
         group = np.sqrt((e2 @ self._gw.T) / self._gw_sum) * 10.0
         return SequenceErrors(a, np.sqrt(e2.mean(axis=1)) * 10.0, np.sqrt(e2.max(axis=1)) * 10.0, e2.sum(axis=1),
                               group)
 
-    def fit(self, frame: ArrayLike, prev: NDArray[np.float64] | None = None) -> FitResult:
+    def fit(self, frame: ArrayLike, prev: NDArray[np.float64] | None = None,
+            target: NDArray[np.float64] | None = None) -> FitResult:
         """Fit one frame (n, 3) cm and report its errors."""
         f = check_vertices("frame", frame, self.model.n_vertices)
-        a = self.solve(f, prev)
+        a = self.solve(f, prev, target)
         recon = self._neutral + a @ self._a
         return self.report(f, a, recon.reshape(-1, 3))
+
+    def fit_geometric(self, frame: ArrayLike) -> FitResult:
+        """The fit without the per-shape pulls (``shape_ridge``): what the shapes alone explain of
+        the frame. It keeps its own warm start and leaves :attr:`prev` alone."""
+        f = check_vertices("frame", frame, self.model.n_vertices)
+        if not self.shape_ridge.any():
+            return self.fit(f, prev=self.prev)
+        if self._qp_geometric is None:
+            self._qp_geometric = BoxQP(self._h - np.diag(self.shape_ridge))
+        c = self._am @ (f.reshape(-1) - self._neutral)
+        if self.lt:
+            c += self.lt * self.prev
+        a = self._qp_geometric.solve(c)
+        return self.report(f, a, (self._neutral + a @ self._a).reshape(-1, 3))
 
     def report(self, frame: NDArray[np.float64], a: NDArray[np.float64], recon: NDArray[np.float64]) -> FitResult:
         r = frame - recon

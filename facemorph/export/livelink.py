@@ -1,7 +1,9 @@
 """Live Link Face CSV: Epic's 63 columns (timecode, count, 52 ARKit blendshapes, head and eyes).
 
-Written when the shapes carry ARKit names, for example after retargeting onto an ARKit rig such as
-ICT-FaceKit. Names match case-insensitively, with ``_L``/``_R`` accepted for ``Left``/``Right``;
+Written when the shapes carry ARKit names: a capture with the ARKit rig (the default), or a session
+retargeted onto an ARKit rig such as ICT-FaceKit. ``TongueOut``, which the rig has no shape for (no
+landmark sees the tongue), is the landmark network's own tongue-out score. Names match
+case-insensitively, with ``_L``/``_R`` accepted for ``Left``/``Right``;
 where a rig splits an ARKit shape in two (ICT's ``browInnerUp_L``/``_R``, ``cheekPuff_L``/``_R``)
 the halves are averaged. Head yaw, pitch and roll are radians; the eye columns are each eye's gaze
 (yaw, pitch in radians in the face frame, roll 0; facemorph.gaze), 0 when the session has none.
@@ -17,7 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..files import atomic_write
-from .animation import pose_tracks, weight_track
+from .animation import hold_gaps, pose_tracks
 
 ARKIT_52 = (
     "EyeBlinkLeft", "EyeLookDownLeft", "EyeLookInLeft", "EyeLookOutLeft", "EyeLookUpLeft", "EyeSquintLeft",
@@ -64,13 +66,30 @@ def arkit_columns(names: list[str]) -> dict[int, list[int]]:
     return out
 
 
-def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> Path:
-    """Write the session as a Live Link Face CSV; ``ValueError`` when the shapes are not ARKit-named."""
+def livelink_values(session) -> np.ndarray:
+    """(T, 52) the session's ARKit channels in Live Link Face's order (:data:`ARKIT_52`), NaN where
+    there is no face: each channel the mean of the shapes that carry its name; ``TongueOut``, which
+    no rig shape carries, the landmark network's tongue-out score when the session has it.
+    ``ValueError`` when the shapes are not ARKit-named."""
     columns = arkit_columns(session.model.names)
     if len(columns) < MIN_MATCHES:
         raise ValueError(f"shapes: only {len(columns)} of the 52 ARKit names found in the model; Live Link "
-                         "Face CSV needs ARKit-named shapes (retarget onto an ARKit rig first)")
-    w = weight_track(session.weights)
+                         "Face CSV needs ARKit-named shapes (capture with the ARKit rig, or retarget onto an "
+                         "ARKit rig first)")
+    w = np.asarray(session.weights, np.float64)
+    out = np.zeros((session.n_frames, len(ARKIT_52)))
+    for j, idx in columns.items():
+        out[:, j] = w[:, idx].mean(axis=1)
+    tongue = ARKIT_52.index("TongueOut")
+    if tongue not in columns and getattr(session, "tongue_out", None) is not None:
+        out[:, tongue] = np.nan_to_num(np.asarray(session.tongue_out, np.float64))
+    out[~np.asarray(session.found, bool)] = np.nan
+    return out
+
+
+def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> Path:
+    """Write the session as a Live Link Face CSV; ``ValueError`` when the shapes are not ARKit-named."""
+    values = np.clip(hold_gaps(livelink_values(session)), 0.0, 1.0)
     quat, _ = pose_tracks(session.pose)
     ypr = Rotation.from_quat(quat).as_euler("YXZ")  # yaw about +y, pitch about +x, roll about +z
     eyes = eye_columns(session)
@@ -86,8 +105,7 @@ def write_livelink_csv(path: str | Path, session, fps: float | None = None) -> P
             frame = t * fps
             hh, mm, ss = int(t // 3600), int(t % 3600 // 60), int(t % 60)
             code = f"{hh:02d}:{mm:02d}:{ss:02d}:{int(frame % fps):02d}.{round((frame % 1) * 1000) % 1000:03d}"
-            values = [float(np.mean(w[i, columns[j]])) if j in columns else 0.0 for j in range(52)]
-            out.writerow([code, 61, *(f"{v:.6f}" for v in values), *(f"{a:.6f}" for a in ypr[i]),
+            out.writerow([code, 61, *(f"{v:.6f}" for v in values[i]), *(f"{a:.6f}" for a in ypr[i]),
                           *(f"{a:.6f}" for a in eyes[i])])
     return path
 
