@@ -66,7 +66,7 @@ def livelink(session) -> np.ndarray:
 
 def reference_columns(arkit: np.ndarray) -> np.ndarray:
     """(T, 52) MediaPipe's scores in Live Link Face's column order (TongueOut: NaN, MediaPipe has none)."""
-    from facemorph.export.livelink import canonical_name
+    from facemorph.names import name_key as canonical_name
 
     index = {canonical_name(n): i for i, n in enumerate(ARKIT_NAMES)}
     out = np.full((len(arkit), len(ARKIT_52)), np.nan)

@@ -86,15 +86,22 @@ def shared_clips(data: Path | None) -> list[Path]:
 def demo_clip(folder: Path) -> Path:
     """The demo's synthetic clip (facemorph.demo), written once into ``folder``; its truth beside it
     (``demo_truth.npz``: field weights, names, gaze)."""
+    import hashlib
+
     import numpy as np
 
+    import facemorph.demo
+
+    # the clip is remade when the demo's code changes (its source's hash is kept with the truth)
+    key = hashlib.sha256(Path(facemorph.demo.__file__).read_bytes()).hexdigest()[:16]
     path = folder / "demo_clip.mp4"
     truth = folder / "demo_truth.npz"
-    if not (path.is_file() and truth.is_file()):
+    fresh = path.is_file() and truth.is_file() and str(np.load(truth).get("demo_source", "")) == key
+    if not fresh:
         from facemorph.demo import make_demo_clip, write_clip
 
         folder.mkdir(parents=True, exist_ok=True)
         clip = make_demo_clip()
         write_clip(path, clip)
-        np.savez(truth, weights=clip.weights, names=np.array(clip.names), gaze=clip.gaze)
+        np.savez(truth, weights=clip.weights, names=np.array(clip.names), gaze=clip.gaze, demo_source=key)
     return path

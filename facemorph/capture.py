@@ -185,6 +185,7 @@ class Capture:
         self.neutral_frames = np.zeros(0, np.int64)
         # (row, image landmarks, t, mouth texture) of the frames before the neutral
         self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
+        self._scored: tuple | None = None  # (generator key, scored names, their ARKit indices): named_target
         self._rows = TakeRows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
@@ -374,15 +375,18 @@ class Capture:
         gen = self.generator
         if gen is None or not gen.prior:
             return None
+        key = (id(gen.prior), gen.driven)
+        if self._scored is None or self._scored[0] != key:  # the scored names (not the gaze-driven ones)
+            names = [n for n in gen.prior if n in ARKIT_NAMES and n not in gen.driven]
+            self._scored = (key, names, np.array([ARKIT_NAMES.index(n) for n in names], np.int64))
+        _, names, index = self._scored
         out: dict[str, float] = {}
         if arkit is not None and np.isfinite(arkit).all():
             # MediaPipe reads a face against a generic neutral, the rig against this person's: its
             # scores are taken relative to what it reads on the neutral, (s - s0) / (1 - s0)
-            rest = self.arkit_rest if self.arkit_rest is not None else np.zeros(len(ARKIT_NAMES))
-            rel = np.clip((np.asarray(arkit, np.float64) - rest) / np.maximum(1.0 - rest, 1e-3), 0.0, 1.0)
-            out.update({n: float(rel[ARKIT_NAMES.index(n)]) for n in gen.prior if n in ARKIT_NAMES})
-        for name in gen.driven:  # set by the gaze alone; unknown without it
-            out.pop(name, None)
+            rest = self.arkit_rest[index] if self.arkit_rest is not None else np.zeros(len(index))
+            rel = np.clip((np.asarray(arkit, np.float64)[index] - rest) / np.maximum(1.0 - rest, 1e-3), 0.0, 1.0)
+            out = dict(zip(names, rel.tolist(), strict=True))
         if gaze is not None and self.gaze_rest is not None:
             out.update(eye_look(gaze, self.gaze_rest))
         return out
@@ -666,7 +670,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     cap = Capture(settings, str(getattr(source, "name", input)), previous)
     streamer = None
     if settings.stream:
-        from .export.vmc import VmcStreamer
+        from .export.vmc import VmcStreamer, blend_channels
 
         streamer = VmcStreamer(settings.stream)
     if freeze and cap.generator is not None:
@@ -695,8 +699,10 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
             cap.process(item)
             if streamer is not None and cap.generator is not None and cap._rows.last("found"):
                 names = cap.generator.model.names
-                streamer.send(names, cap._rows.last("weights")[: len(names)], cap._rows.last("pose"),
-                              cap._rows.last("gaze"), cap.eyes.centres if cap.eyes is not None else None)
+                names, values = blend_channels(names, cap._rows.last("weights")[: len(names)],
+                                               cap._rows.last("tongue_out"))
+                streamer.send(names, values, cap._rows.last("pose"), cap._rows.last("gaze"),
+                              cap.eyes.centres if cap.eyes is not None else None)
             if on_frame is not None:
                 on_frame(cap, item)
             if output is not None and time.monotonic() - last_save > settings.autosave_s:

@@ -207,7 +207,8 @@ def _capture_settings(args: argparse.Namespace):
         min_cutoff=args.filter_min_cutoff, beta=args.filter_beta, fov_deg=args.fov,
         keep_landmarks=args.keep_landmarks, live=args.live, autosave_s=args.autosave, threads=args.threads,
         orientation=args.orientation, rotate=args.rotate, mirror=args.mirror, max_frames=args.max_frames,
-        stream=getattr(args, "stream", None), backend=getattr(args, "backend", None))
+        stream=getattr(args, "stream", None), backend=getattr(args, "backend", None), rig=args.rig,
+        rig_transfer=args.rig_transfer, score_prior=args.score_prior, relax_neutral=not args.keep_neutral_expression)
 
 
 class _StopOnSignal:
@@ -429,11 +430,28 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _map_method(args: argparse.Namespace, source, target) -> str:
+    """names, examples or geometry: what the user asked for, else by name when the rigs share their
+    naming (the ARKit rig of a capture onto an ARKit-named rig), else geometry."""
+    from .retarget.matching import MIN_SHARED_NAMES, shared_names
+
+    asked = [m for m, on in (("names", args.by_name), ("examples", bool(args.examples)),
+                             ("geometry", bool(args.auto or args.correspondences or args.landmarks68))) if on]
+    if len(asked) > 1:
+        raise UserError(f"give one way to match the shapes, got {' and '.join(asked)}")
+    if asked:
+        return asked[0]
+    return "names" if shared_names(source.names, target.names) >= MIN_SHARED_NAMES else "geometry"
+
+
 def _solve_map(args: argparse.Namespace, source, target):
-    from .retarget.matching import load_examples, match_by_examples
+    from .retarget.matching import load_examples, match_by_examples, match_by_names
     from .retarget.rigs import match_rigs
 
-    if args.examples:
+    method = _map_method(args, source, target)
+    if method == "names":
+        return match_by_names(source.names, target.names)
+    if method == "examples":
         x, y = load_examples(args.examples, source.names, target.names)
         return match_by_examples(x, y, source.names, target.names, args.ridge, args.sparsity)
     si, ti, info = _correspondences(args, source, target.neutral, target.faces)
@@ -470,18 +488,22 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     session = Session.load(args.session)
     target = load_rig(args.target_model, args.units)
     if args.map:
-        if args.examples or args.correspondences or args.landmarks68 or args.auto:
-            raise UserError("--map gives the conversion matrix; do not combine it with --examples or correspondences")
+        if args.examples or args.correspondences or args.landmarks68 or args.auto or args.by_name:
+            raise UserError("--map gives the conversion matrix; do not combine it with --examples, --by-name "
+                            "or correspondences")
         cmap = load_map(args.map, session.model.names, target.names)
         how = {"map": str(args.map)}
     else:
+        how = {"solved": _map_method(args, session.model, target)}
         cmap = _solve_map(args, session.model, target)
-        how = {"solved": "examples" if args.examples else "geometry"}
         if args.write_map:
             save_map(args.write_map, cmap)
     out = retarget_session(session, cmap, target, how).save(_session_path(args.output))
-    summary = {"written": str(out), "frames": session.n_frames, **_map_summary(cmap)}
-    _emit(args, summary, f"retargeted {session.n_frames} frames onto {len(target.names)} target shapes -> {out}")
+    method = how.get("solved", "map")
+    summary = {"written": str(out), "frames": session.n_frames, "method": method, **_map_summary(cmap)}
+    driven = int(cmap.aligned_to(session.model.names, list(target.names)).matrix.any(axis=1).sum())
+    _emit(args, summary, f"retargeted {session.n_frames} frames onto {len(target.names)} target shapes "
+          f"({method}: {driven} driven) -> {out}")
     return 0
 
 
@@ -516,7 +538,7 @@ def _add_generation_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_correspondence_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("correspondences (default --auto)")
+    g = p.add_argument_group("correspondences (default --auto; for match/retarget, unless the names match)")
     g.add_argument("--correspondences", default=None, help="CSV of source_index,target_index or source_index,x,y,z")
     g.add_argument("--landmarks68", default=None, help="JSON with the target's 68 iBUG landmark vertices")
     g.add_argument("--auto", action="store_true", help="register the face onto the target automatically")
@@ -535,6 +557,22 @@ def _add_capture_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live", action="store_true", help="webcam semantics: real-time arrival, drop when behind")
     p.add_argument("--autosave", type=float, default=30.0, help="autosave interval, seconds")
     p.add_argument("--stream", help="stream every frame live over VMC/OSC: vmc://HOST:PORT (default port 39539)")
+    from .blendshapes.adapt import TRANSFERS
+    from .capture import RIGS, CaptureSettings
+
+    d = CaptureSettings()
+    g = p.add_argument_group("the rig")
+    g.add_argument("--rig", choices=RIGS, default=d.rig,
+                   help="arkit (default): ARKit-named shapes adapted to the person, correctives on top; "
+                        "none: the paper's generator alone (shapes named shapeNNN_GROUP)")
+    g.add_argument("--rig-transfer", choices=TRANSFERS, default=d.rig_transfer,
+                   help="how the template's shapes reach the person's face (default deformation transfer)")
+    g.add_argument("--score-prior", type=float, default=d.score_prior,
+                   help="pull of the named shapes toward MediaPipe's scores, relative to their geometry "
+                        "(default 1; 0: geometry alone)")
+    g.add_argument("--keep-neutral-expression", action="store_true",
+                   help="keep the expression MediaPipe reads on the neutral frames (default: take a smile "
+                        "held at the start out of the neutral)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -629,6 +667,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--map", default=None, help="conversion map TOML (else it is solved)")
             p.add_argument("--write-map", default=None, help="also write the solved map as TOML")
         p.add_argument("--examples", default=None, help="paired example poses TOML: solve the map from them")
+        p.add_argument("--by-name", action="store_true",
+                       help="match shapes by name (the default when both rigs are ARKit-named)")
         _add_correspondence_args(p)
         p.add_argument("--ridge", type=float, default=0.01, help="cross-talk regularisation (unitless)")
         p.add_argument("--sparsity", type=float, default=0.02, help="L1 sparsity (unitless)")

@@ -228,7 +228,7 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
     ``output`` ending in ``.mp4`` gets a video; anything else is a folder of PNGs. ``view="error"``
     needs the session's metric landmarks (``--keep-landmarks``). ``view="retarget"`` animates
     ``target`` (a BlendshapeModel, e.g. from ``facemorph transfer``) with the session's weights, matched
-    by shape name.
+    by shape name (facemorph.names: ``eyeBlinkLeft`` drives ``EyeBlinkLeft`` and ``eyeBlink_L``).
     """
     from pathlib import Path
 
@@ -254,9 +254,10 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
     if view == "retarget":
         if target is None:
             raise ValueError("view retarget needs a target rig (--target-model)")
-        index = {n: j for j, n in enumerate(model.names)}
-        name_map = np.array([index.get(n, -1) for n in target.names])
-        if (name_map < 0).all():
+        from .names import name_matrix
+
+        name_map = name_matrix(model.names, target.names)  # (t, k): ARKit names in any spelling
+        if not name_map.any():
             raise ValueError("the target rig shares no shape name with the session's model")
     if view == "error" and session.metric is None:
         raise ValueError("view error needs the captured landmarks: capture with --keep-landmarks")
@@ -274,7 +275,7 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
             weights = np.nan_to_num(session.weights[i].astype(np.float64))
             recon = model.evaluate(weights)
             if name_map is not None:
-                tv = target.evaluate(np.where(name_map >= 0, weights[np.maximum(name_map, 0)], 0.0))
+                tv = target.evaluate(np.clip(name_map @ weights, 0.0, 1.0))
                 # frame the target by its height (the default camera frames an 18 cm face)
                 img = renderer.render(tv, target.faces, eye=(0.0, 0.0, CAMERA_DISTANCE_CM * np.ptp(tv[:, 1]) / 18.0))
             elif view == "error":

@@ -167,9 +167,12 @@ class StudioEngine:
         self.error: BaseException | None = None
         self._cap = None
         self._retarget = None
+        self._retarget_map: tuple | None = None  # ((source names, target id), (t, k) name matrix)
         self._edges = None  # the landmark mesh's edges, for drawing it over the video
         self.done = threading.Event()
         self.playback = self.source.endswith(".npz")
+        self._prior: dict = {}
+        self._prior_of = None  # the played model whose adapted template _prior holds
 
     # --- life cycle ---------------------------------------------------------------------------------
 
@@ -343,12 +346,12 @@ class StudioEngine:
                 img = draw_eyes(draw_landmarks(small, lm, self._edges), lm, gaze)
         retarget = None
         if self._retarget is not None and len(weights):
-            w = np.zeros(self._retarget.n_shapes)
-            index = {n: i for i, n in enumerate(names)}
-            for j, n in enumerate(self._retarget.names):
-                if n in index:
-                    w[j] = weights[index[n]]
-            retarget = self._retarget.evaluate(w)
+            key = (tuple(names), id(self._retarget))
+            if self._retarget_map is None or self._retarget_map[0] != key:  # names change rarely
+                from .names import name_matrix
+
+                self._retarget_map = (key, name_matrix(list(names), list(self._retarget.names)))
+            retarget = self._retarget.evaluate(np.clip(self._retarget_map[1] @ np.asarray(weights), 0.0, 1.0))
         now = time.monotonic()
         self._times.append(now)
         fps = (len(self._times) - 1) / (self._times[-1] - self._times[0]) if len(self._times) > 1 and \
@@ -428,6 +431,27 @@ class StudioEngine:
             return self.session.model if self.session is not None else None
         gen = self._cap.generator if self._cap is not None else None
         return gen.model if gen is not None else None
+
+    def template_shape(self, index: int) -> NDArray[np.float64] | None:
+        """(468, 3) cm: shape ``index`` of the current model as its adapted ARKit template has it
+        (the neutral plus the template's delta for this person), or None for a corrective, a model
+        without the rig, or before the neutral is set. What the personal shape is compared with."""
+        model = self.current_model()
+        if model is None or not 0 <= index < model.n_shapes:
+            return None
+        gen = self._cap.generator if self._cap is not None and not self.playback else None
+        prior = gen.prior if gen is not None else self._played_prior(model)
+        delta = prior.get(model.names[index])
+        return None if delta is None else model.neutral + delta
+
+    def _played_prior(self, model) -> dict:
+        """The adapted template of a played session's model (computed once: one transfer solve)."""
+        if self._prior_of is not model:
+            from .blendshapes.template import template_prior
+
+            settings = self.session.settings if self.session is not None else {}
+            self._prior, self._prior_of = template_prior(model, settings.get("rig_transfer", "deformation")), model
+        return self._prior
 
     def current_session(self):
         """The session as it stands (capture: built from the running capture; playback: the file)."""

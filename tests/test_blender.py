@@ -56,7 +56,8 @@ def test_blender_addon_registers_and_applies_a_received_bundle(tmp_path):
 
     if not BLENDER_PY.exists():
         pytest.fail("Blender is not installed: run `make setup` (it makes .venv-blender with bpy)")
-    names = ["jaw_open", "smile_left", "brow_raise"]
+    names = ["jawOpen", "eyeBlinkLeft", "brow_raise"]  # the add-on's avatar spells one "EyeBlinkLeft"
+    keys = ["jawOpen", "EyeBlinkLeft", "brow_raise"]
     values = [0.25, 0.5, 0.75]
     bundle = tmp_path / "bundle.bin"
     bundle.write_bytes(frame_bundle(names, np.array(values), np.eye(4)).dgram)
@@ -69,7 +70,7 @@ def test_blender_addon_registers_and_applies_a_received_bundle(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     got = json.loads(next(x for x in out.stdout.splitlines() if x.startswith("FACEMORPH_JSON ")).split(" ", 1)[1])
     assert got["applied"] == 1
-    assert np.allclose([got["values"][n] for n in names], values, atol=1e-6)
+    assert np.allclose([got["values"][k] for k in keys], values, atol=1e-6)  # names match without case
 
 
 def test_addon_osc_parser_reads_python_osc_bundles():

@@ -261,9 +261,10 @@ def test_capture_streams_vmc_to_a_loopback_receiver(demo_clip):
     from pythonosc.osc_server import ThreadingOSCUDPServer
 
     path, _ = demo_clip
-    applies = []
+    applies, names = [], set()
     disp = Dispatcher()
     disp.map("/VMC/Ext/Blend/Apply", lambda address, *a: applies.append(time.monotonic()))
+    disp.map("/VMC/Ext/Blend/Val", lambda address, name, value: names.add(name))
     server = ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     session = capture(path, None, max_frames=90, stream=f"vmc://127.0.0.1:{server.server_address[1]}")
@@ -271,6 +272,10 @@ def test_capture_streams_vmc_to_a_loopback_receiver(demo_clip):
     server.shutdown()
     streamed = session.provenance["stats"]["streamed"]
     assert streamed > 0 and len(applies) == streamed  # every frame sent after calibration arrived
+    # ARKit's names, as perfect-sync avatars look them up, with the tongue from the network's score
+    from facemorph.landmarks.arkit import ARKIT_NAMES
+
+    assert set(ARKIT_NAMES[1:]) <= names  # all 52 ("_neutral" is not a shape)
 
 
 def test_capture_leaves_the_callers_floating_point_state_alone():
@@ -278,3 +283,61 @@ def test_capture_leaves_the_callers_floating_point_state_alone():
     tiny = np.finfo(np.float64).tiny
     capture("sample:astronaut", None)
     assert tiny / 4 > 0
+
+
+def test_a_capture_speaks_arkit_everywhere(demo_clip, demo_session, tmp_path, capsys):
+    """Live Link Face CSV, GLB and retargeting onto an ARKit-named rig, straight from a capture."""
+    import csv
+
+    import pygltflib
+
+    from facemorph.export.livelink import ARKIT_52, livelink_values
+
+    _, clip = demo_clip
+    session, path = demo_session
+    # Live Link Face: the rig's own fitted weights under Epic's names, the tongue from the network
+    assert main(["export", str(path), "-o", str(tmp_path / "take.csv"), "--format", "livelink"]) == 0
+    rows = list(csv.reader((tmp_path / "take.csv").open()))
+    col = {n: i for i, n in enumerate(rows[0])}
+    values = np.array([[float(r[col[n]]) for n in ARKIT_52] for r in rows[1:]])
+    assert values.shape == (session.n_frames, 52)
+    for field, channel in (("jaw_open", "JawOpen"), ("blink", "EyeBlinkLeft"), ("blink", "EyeBlinkRight")):
+        r = np.corrcoef(clip.weights[:, clip.names.index(field)], values[:, ARKIT_52.index(channel)])[0, 1]
+        assert r >= NAMED_CHANNEL_R, (channel, r)
+    assert np.allclose(values[:, ARKIT_52.index("TongueOut")], np.nan_to_num(session.tongue_out), atol=1e-5)
+    # GLB: the morph targets carry the rig's names
+    assert main(["export", str(path), "-o", str(tmp_path / "take.glb")]) == 0
+    names = pygltflib.GLTF2().load(str(tmp_path / "take.glb")).meshes[0].extras["targetNames"]
+    assert names == session.model.names and "eyeBlinkLeft" in names and "jawOpen" in names
+    # retarget onto a rig that spells ARKit as ICT does (eyeBlink_L, browInnerUp split in halves):
+    # no correspondences, no matching; the correctives drive nothing
+    from dataclasses import replace
+
+    from facemorph.names import name_key
+
+    model = session.model
+    ict = [n[:-4] + "_L" if n.endswith("Left") else n[:-5] + "_R" if n.endswith("Right") else n
+           for n in model.names if not n.startswith("corrective_")]
+    split = ict.index("browInnerUp")
+    ict[split:split + 1] = ["browInnerUp_L", "browInnerUp_R"]
+    src = [model.names.index(n) for n in model.names if not n.startswith("corrective_")]
+    deltas = model.deltas[src]
+    deltas = np.concatenate([deltas[:split], deltas[split:split + 1] / 2, deltas[split:]])
+    target = replace(model, deltas=deltas, names=ict, shape_group=np.zeros(len(ict), np.int64),
+                     group_weights=np.ones((1, 468)), group_names=["face"])
+    target.save(tmp_path / "ict_like.npz")
+    capsys.readouterr()
+    assert main(["retarget", str(path), "--target-model", str(tmp_path / "ict_like.npz"), "-o",
+                 str(tmp_path / "r.npz"), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["target_shapes"] == len(ict) and summary["nonzero"] == len(ict)
+    back = Session.load(tmp_path / "r.npz")
+    assert back.provenance["retarget"] == {"solved": "names"}
+    assert np.allclose(livelink_values(back), livelink_values(session), atol=1e-5, equal_nan=True)
+    assert name_key(back.model.names[0]) == name_key(model.names[0])
+    assert np.array_equal(back.gaze, session.gaze, equal_nan=True)  # the eyes come along
+    capsys.readouterr()
+    assert main(["retarget", str(path), "--target-model", str(tmp_path / "ict_like.npz"), "-o",
+                 str(tmp_path / "r2.npz"), "--by-name", "--auto"]) == 2
+    err = capsys.readouterr().err
+    assert "one way to match" in err and len(err.splitlines()) == 1

@@ -178,10 +178,11 @@ def test_vmc_stream_loopback_receives_every_frame_in_order():
 
 
 def test_livelink_csv_has_epics_63_columns_and_matches_names(tmp_path):
-    from facemorph.export.livelink import ARKIT_52, HEADER, canonical_name, write_livelink_csv
+    from facemorph.export.livelink import ARKIT_52, HEADER, write_livelink_csv
+    from facemorph.names import name_key
 
     assert len(HEADER) == 63 and len(ARKIT_52) == 52
-    assert canonical_name("eyeBlink_L") == canonical_name("EyeBlinkLeft") == "eyeblinkleft"
+    assert name_key("eyeBlink_L") == name_key("EyeBlinkLeft") == name_key("eyeblink_left") == "eyeblinkleft"
     s = _session()
     with pytest.raises(ValueError, match="ARKit"):
         write_livelink_csv(tmp_path / "no.csv", s)

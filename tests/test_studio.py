@@ -181,3 +181,66 @@ def test_error_plot_draws_the_curve_threshold_and_markers():
     assert ((r > 200) & (g > 100) & (g < 150) & (b < 60)).any()  # a shape-added marker
     empty = error_plot_image(np.zeros(0), np.zeros(0), np.zeros(0), 1.0)
     assert empty.shape == (200, 320, 3)
+
+
+def _rig_session(frames: int = 120) -> tuple[Session, np.ndarray]:
+    """A session with the ARKit rig on a person 5% larger than the canonical face, whose jawOpen is
+    their own (its template motion 30% deeper) and one corrective; and the adapted template's jaw."""
+    from dataclasses import replace
+
+    from facemorph.blendshapes.template import arkit_rig
+
+    face = load_canonical_face()
+    rig, adapted = arkit_rig(face.vertices * 1.05, face.faces)
+    jaw = rig.names.index("jawOpen")
+    deltas = np.concatenate([rig.deltas, 0.2 * rig.deltas[jaw:jaw + 1]])
+    deltas[jaw] *= 1.3
+    model = replace(rig, deltas=deltas, names=[*rig.names, "corrective_001"],
+                    shape_group=np.append(rig.shape_group, 0))
+    t = np.arange(frames) / 30.0
+    w = np.zeros((frames, model.n_shapes), np.float32)
+    w[:, jaw] = 0.5 + 0.5 * np.sin(3 * t)
+    recon = model.evaluate(w.astype(np.float64))
+    nan = np.full(frames, 0.3)
+    s = Session(model, t, np.ones(frames, bool), w, np.tile(np.eye(4), (frames, 1, 1)), nan, nan, nan,
+                np.zeros((frames, len(model.group_names))), metric=recon.astype(np.float32), image_size=(640, 480),
+                settings={"rig": "arkit", "rig_transfer": "deformation"})
+    return s, model.neutral + adapted[jaw]
+
+
+def test_engine_shows_a_named_shape_against_its_template(tmp_path):
+    session, template_jaw = _rig_session()
+    eng = StudioEngine(str(session.save(tmp_path / "rig.npz")), realtime=False).start()
+    try:
+        _wait(lambda: eng.latest() is not None)
+        jaw = eng.current_model().names.index("jawOpen")
+        assert np.abs(eng.template_shape(jaw) - template_jaw).max() < 1e-6  # the adapted template's jaw
+        assert eng.template_shape(eng.current_model().n_shapes - 1) is None  # a corrective has none
+        assert eng.template_shape(999) is None
+    finally:
+        eng.stop()
+
+
+@pytest.mark.skipif(XVFB is None, reason="xvfb-run is not installed (scripts/install_system_packages.sh)")
+def test_studio_solo_shows_the_template_beside_the_personal_shape(tmp_path):
+    session, _ = _rig_session(300)
+    shot = tmp_path / "solo.png"
+    cmd = [XVFB, "-a", "-s", "-screen 0 1280x800x24", sys.executable, "-m", "facemorph.cli", "studio",
+           str(session.save(tmp_path / "rig.npz")), "--solo", "jawOpen", "--screenshot", str(shot),
+           "--quit-after", "5", "--settings", str(tmp_path / "studio.toml")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    import cv2
+
+    img = cv2.cvtColor(cv2.imread(str(shot)), cv2.COLOR_BGR2RGB).astype(int)
+    from facemorph_studio.app import BAR_W, LEFT_W, RIGHT_W
+
+    view = img[60:740, LEFT_W + 10 : 1280 - RIGHT_W - BAR_W - 12]
+    background = np.median(view.reshape(-1, 3), axis=0)
+    drawn = np.abs(view - background).sum(axis=2) > 60
+    thirds = np.array_split(drawn, 3, axis=1)
+    assert all(t.mean() > 0.02 for t in thirds), [t.mean() for t in thirds]  # captured, personal, template
+    # the personal jaw is 30% deeper than the template's: its chin is coloured warm (distance shown)
+    r, b = view[..., 0], view[..., 2]
+    warm = (r > 120) & (r > 1.5 * b)
+    assert warm[:, view.shape[1] // 3 : 2 * view.shape[1] // 3].mean() > 0.002

@@ -22,7 +22,8 @@ def main() -> int:
     bpy.ops.mesh.primitive_cube_add()
     obj = bpy.context.active_object
     obj.shape_key_add(name="Basis")
-    for name in ("jaw_open", "smile_left", "brow_raise"):
+    # an avatar's keys: one as facemorph names it, one in perfect-sync spelling, one of its own
+    for name in ("jawOpen", "EyeBlinkLeft", "brow_raise"):
         obj.shape_key_add(name=name)
     scene = bpy.context.scene
     scene.facemorph_target = obj

@@ -47,10 +47,19 @@ REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
 #: Usage (exponential moving average of a shape's weight) below which a shape may be pruned.
 PRUNE_USAGE = 0.01
-#: The refinement's pull of a named (template) shape toward its adapted template, relative to
-#: trace(A^T A) / k: an unexercised shape stays at its template, a shape that frames use becomes this
-#: person's (a prior with the weight of ~5% of the reservoir's frames).
-PRIOR_REL = 0.05
+#: The refinement's pull of a named (template) shape toward its adapted template, per remembered
+#: frame: the prior weighs as much as 0.5% of the reservoir's frames showing the template at full
+#: weight, whatever the other shapes do. A shape the frames use (its weights' sum of squares well
+#: above that) becomes this person's. benchmarks/arkit_rig.py: 0.0005-0.01 all meet the rig issue's
+#: bounds; the stronger priors give ~0.01 higher channel correlation and ~0.05 mm more fit RMS.
+PRIOR_REL = 0.005
+#: A named shape is refined once the remembered frames exercise it: the sum of its squared weights
+#: reaches this fraction of the frames (2%: e.g. 8% of the frames at weight 0.5). Below it, the
+#: weights are small ones that explain what other shapes leave (on a synthetic take that moved only
+#: jawOpen and a smile, eyeWide and eyeLook took weights ~0.08 and their shapes drifted by 150%),
+#: and the shape is held at its template, with a ridge of HOLD_REL relative to trace(A^T A) / k.
+MIN_EXERCISE = 0.02
+HOLD_REL = 1e6
 #: A named shape driven by a measurement (the eyeLook shapes, from the gaze) is pulled to its target
 #: this hard, relative to the shape's own Gram diagonal: the fit then takes the measurement as is.
 DRIVEN_REL = 1e3
@@ -376,10 +385,13 @@ class AutoGenerator:
             scale = np.trace(ata) / k + 1e-12
             ridge = np.full(k, REFINE_RIDGE * scale)
             anchor = self.model.deltas.copy()
+            exercised = np.diag(ata) >= MIN_EXERCISE * len(x)
             for j, name in enumerate(self.model.names):
                 if name in self.prior:
-                    ridge[j] = max(self.settings.prior_weight * scale, 1e-12)
                     anchor[j] = self.prior[name]
+                    # exercised: pulled toward its template; else (small weights that explain what other
+                    # shapes leave) held at its template, so that it keeps its meaning
+                    ridge[j] = max(self.settings.prior_weight * len(x), 1e-12) if exercised[j] else HOLD_REL * scale
             g = wv[:, :, None] * wv[:, None, :] * ata + np.diag(ridge)
             rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge[None, :, None] * anchor.transpose(1, 0, 2)
             deltas = np.linalg.solve(g, rhs).transpose(1, 0, 2)
@@ -399,9 +411,19 @@ class AutoGenerator:
         if self.generate and grow and res.rms_mm <= s.max_plausible_mm:
             self._remember(frame, named_target)
             # growth looks at what the shapes cannot explain geometrically: the fit without the pulls
-            # toward the reading (a corrective must not learn to undo the prior)
-            geometric = res if target is None else self.solver.fit_geometric(frame)
-            changed = self._grow(frame, geometric)
+            # toward the reading (a corrective must not learn to undo the prior). That fit leaves less
+            # than the pulled one, so when the pulled fit's signal is under the threshold (most frames)
+            # the second fit is skipped and its signal taken as the bound
+            missed = None
+            if target is not None and s.policy == "default":
+                missed = self._missed(res, frame)
+                if missed[1].max() > s.threshold_mm:
+                    res_g, missed = self.solver.fit_geometric(frame), None
+                else:
+                    res_g = res
+            else:
+                res_g = res if target is None else self.solver.fit_geometric(frame)
+            changed = self._grow(frame, res_g, missed)
             if changed:
                 self.added_at.append(index)
             if s.policy == "default" and s.refine_every and self._seen % s.refine_every == 0:
@@ -414,7 +436,19 @@ class AutoGenerator:
             self.usage = (1 - decay) * self.usage + decay * res.weights
         return res
 
-    def _grow(self, frame: NDArray[np.float64], res: FitResult) -> int:
+    def _missed(self, res: FitResult, frame: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The default policy's generation signal: the regularised residual (n, 3) cm (the expression
+        the shapes miss, without the landmark noise, which alone would pass any threshold near the
+        noise level) and each vertex group's RMS of it (g,) mm (0 for the rig's own group)."""
+        gw = self.model.group_weights
+        missed = self._process(res.residual, frame)
+        e2 = (missed**2).sum(axis=1)
+        signal_mm = 10.0 * np.sqrt((gw @ e2) / np.maximum(gw.sum(axis=1), 1e-300))
+        signal_mm[~np.isin(np.arange(len(gw)), self._generation_groups())] = 0.0
+        return missed, signal_mm
+
+    def _grow(self, frame: NDArray[np.float64], res: FitResult,
+              missed: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> int:
         s = self.settings
         gw = self.model.group_weights
         if s.policy == "paper":
@@ -430,12 +464,7 @@ class AutoGenerator:
                 self.add_shape(raw, g)
                 n += 1
             return n
-        # Decide on the regularised residual: the expression the basis misses, without the landmark
-        # noise (which alone would pass any threshold near the noise level).
-        missed = self._process(res.residual, frame)
-        e2 = (missed**2).sum(axis=1)
-        signal_mm = 10.0 * np.sqrt((gw @ e2) / np.maximum(gw.sum(axis=1), 1e-300))
-        signal_mm[~np.isin(np.arange(len(gw)), self._generation_groups())] = 0.0  # not the rig's group
+        missed, signal_mm = self._missed(res, frame) if missed is None else missed
         self.last_signal_mm = float(signal_mm.max())
         over = np.flatnonzero(signal_mm > s.threshold_mm)
         if s.tolerance_sse is not None and res.sse_cm2 <= s.tolerance_sse:

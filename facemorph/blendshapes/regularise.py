@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.linalg import factorized
+from scipy.sparse.linalg import splu
 
 from ..canonical import load_canonical_face
 
@@ -30,6 +30,9 @@ DEFAULT_LAMBDA_CM2 = 0.1
 #: An inner-lip pair counts as closed when its gap is at most the neutral's gap plus this (cm): the
 #: network's neutral lips are 1.5-2.3 mm apart, and a parted mouth opens by several mm.
 LIP_CONTACT_CM = 0.1
+#: Up to this many vertices the smoothing is one precomputed dense operator (M + lam K)^-1 M, in
+#: float32 (the 468 face: 0.9 MB, ~32 us a delta); above it, a sparse LU solve.
+DENSE_MAX_VERTICES = 2000
 
 
 def laplacian_operators(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> tuple[sp.csc_matrix, sp.csc_matrix]:
@@ -73,14 +76,23 @@ class LaplacianSmoother:
         else:
             inv_m = sp.diags(1.0 / self.mass.diagonal())
             op = (self.stiffness @ inv_m @ self.stiffness).tocsc()
-        self._solve = factorized((self.mass + self.lam * op).tocsc()) if self.lam > 0 else None
+        self._solve = self._operator = None
+        if self.lam > 0:
+            system = (self.mass + self.lam * op).tocsc()
+            if len(vertices) <= DENSE_MAX_VERTICES:  # the 468 face: one (n, n) product
+                # float32: the 468 operator (0.9 MB) then stays in L2 and the product is memory-bound:
+                # 32 us against 84 us in float64 and 82 us for the sparse LU; it agrees to 2e-7 cm
+                self._operator = np.linalg.solve(system.toarray(), self.mass.toarray()).astype(np.float32)
+            else:
+                self._solve = splu(system).solve
 
     def __call__(self, delta: NDArray[np.float64]) -> NDArray[np.float64]:
         """Smoothed copy of a delta (n, 3)."""
+        if self._operator is not None:
+            return (self._operator @ np.asarray(delta, np.float32)).astype(np.float64)
         if self._solve is None:
             return np.array(delta, np.float64)
-        rhs = self.mass @ delta
-        return np.stack([self._solve(rhs[:, i]) for i in range(3)], axis=1)
+        return self._solve(np.ascontiguousarray(self.mass @ delta))
 
     def energy(self, delta: NDArray[np.float64]) -> float:
         """Dirichlet energy sum_i d_i^T K d_i (cm^2): how rough a delta is."""

@@ -12,13 +12,13 @@ the halves are averaged. Head yaw, pitch and roll are radians; the eye columns a
 from __future__ import annotations
 
 import csv as _csv
-import re
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..files import atomic_write
+from ..names import name_matrix
 from .animation import hold_gaps, pose_tracks
 
 ARKIT_52 = (
@@ -39,31 +39,10 @@ HEADER = ("Timecode", "BlendShapeCount", *ARKIT_52, *EXTRA)
 MIN_MATCHES = 10
 
 
-def canonical_name(name: str) -> str:
-    """``eyeBlink_L`` / ``EyeBlinkLeft`` / ``eyeblink_left`` -> ``eyeblinkleft``."""
-    n = name.strip()
-    n = re.sub(r"[_\-. ]?(L|l)$", "Left", n) if re.search(r"[_\-. ](L|l)$", n) else n
-    n = re.sub(r"[_\-. ]?(R|r)$", "Right", n) if re.search(r"[_\-. ](R|r)$", n) else n
-    return re.sub(r"[^a-z0-9]", "", n.lower())
-
-
 def arkit_columns(names: list[str]) -> dict[int, list[int]]:
-    """ARKit column index -> the shape indices that drive it (averaged)."""
-    lookup: dict[str, list[int]] = {}
-    for i, name in enumerate(names):
-        key = canonical_name(name)
-        lookup.setdefault(key, []).append(i)
-        for half in ("left", "right"):  # a split shape (browInnerUp_L) also drives the unsplit column
-            if key.endswith(half):
-                lookup.setdefault(key[: -len(half)] + "@split", []).append(i)
-    out: dict[int, list[int]] = {}
-    for j, arkit in enumerate(ARKIT_52):
-        key = canonical_name(arkit)
-        if key in lookup:
-            out[j] = lookup[key]
-        elif key + "@split" in lookup:
-            out[j] = lookup[key + "@split"]
-    return out
+    """ARKit column index -> the shape indices that drive it (averaged; facemorph.names)."""
+    a = name_matrix(list(names), list(ARKIT_52))
+    return {j: np.flatnonzero(a[j]).tolist() for j in range(len(ARKIT_52)) if a[j].any()}
 
 
 def livelink_values(session) -> np.ndarray:
@@ -76,10 +55,7 @@ def livelink_values(session) -> np.ndarray:
         raise ValueError(f"shapes: only {len(columns)} of the 52 ARKit names found in the model; Live Link "
                          "Face CSV needs ARKit-named shapes (capture with the ARKit rig, or retarget onto an "
                          "ARKit rig first)")
-    w = np.asarray(session.weights, np.float64)
-    out = np.zeros((session.n_frames, len(ARKIT_52)))
-    for j, idx in columns.items():
-        out[:, j] = w[:, idx].mean(axis=1)
+    out = np.nan_to_num(np.asarray(session.weights, np.float64)) @ name_matrix(session.model.names, list(ARKIT_52)).T
     tongue = ARKIT_52.index("TongueOut")
     if tongue not in columns and getattr(session, "tongue_out", None) is not None:
         out[:, tongue] = np.nan_to_num(np.asarray(session.tongue_out, np.float64))

@@ -4,8 +4,14 @@ Every frame is one OSC bundle: ``/VMC/Ext/Blend/Val (name, value)`` for each sha
 ``/VMC/Ext/Blend/Apply``, then ``/VMC/Ext/Bone/Pos ("Head", px, py, pz, qx, qy, qz, qw)`` (metres,
 face frame -> camera frame) and, with gaze, ``/VMC/Ext/Bone/Pos ("LeftEye" | "RightEye", ...)``: each
 eye bone at its eyeball centre relative to the head (metres), rotated by its gaze (facemorph.gaze:
-the subject's sides, identity looking along +z). Sending runs on its own thread behind a small queue: a slow network or
-receiver never blocks the capture; when the queue is full the oldest frame is dropped and counted.
+the subject's sides, identity looking along +z). Sending runs on its own thread behind a small
+queue: a slow network or receiver never blocks the capture; when the queue is full the oldest frame is
+dropped and counted.
+
+The names are the model's: with the ARKit rig (the default) ARKit's own (``eyeBlinkLeft``), which
+VSeeFace's and VTube Studio's perfect-sync avatars look up (UniVRM matches clip names without
+case), plus ``tongueOut`` from the landmark network's score (:func:`blend_channels`); the rig's
+correctives follow under their ``corrective_NNN`` names, which an avatar without them ignores.
 """
 
 from __future__ import annotations
@@ -35,6 +41,24 @@ def parse_vmc_url(url: str) -> tuple[str, int]:
     except ValueError:
         raise ValueError(f"--stream: bad port in {url!r}") from None
     return p.hostname or DEFAULT_HOST, port
+
+
+#: ARKit's tongue shape: no rig shape carries it, the landmark network scores it.
+TONGUE = "tongueOut"
+
+
+def blend_channels(names: list[str], weights: NDArray[np.floating],
+                   tongue_out: float | None = None) -> tuple[list[str], NDArray[np.float64]]:
+    """The (name, value) channels of one frame: the model's shapes, and for an ARKit-named model
+    without a tongue shape, ``tongueOut`` from the network's score (``tongue_out`` in [0, 1])."""
+    from .livelink import MIN_MATCHES, arkit_columns
+
+    names, values = list(names), np.asarray(weights, np.float64)
+    if (tongue_out is not None and np.isfinite(tongue_out) and TONGUE.lower() not in {n.lower() for n in names}
+            and len(arkit_columns(names)) >= MIN_MATCHES):
+        names.append(TONGUE)
+        values = np.append(values, float(tongue_out))
+    return names, values
 
 
 #: VMC / VRM humanoid bone names of the eyes, in facemorph.gaze's eye order.

@@ -20,6 +20,10 @@ Two ways, both bounded and regularised:
 
 Both return a :class:`~facemorph.retarget.mapping.ConversionMap` with each source shape's relative fit
 error, so a user can see which shapes the target cannot express.
+
+Between two rigs that name their shapes alike (the ARKit rig of a capture and ICT-FaceKit, or any
+ARKit-named avatar) nothing needs solving: :func:`match_by_names` is the identity by name
+(:mod:`facemorph.names`), and the correctives, which no other rig has, drive nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..blendshapes.solver import solve_box_qp
+from ..names import name_matrix
 from ..procrustes import weighted_similarity
 from ..tomlfile import read_toml
 from ..validation import as_array, check_vertices
@@ -103,6 +108,31 @@ def match_by_geometry(source_points: ArrayLike, source_deltas: ArrayLike, source
     return ConversionMap(source_names, target_names, a, err,
                          comment=f"solved from geometry at {len(idx)} correspondences "
                                  f"(ridge {ridge}, sparsity {sparsity})")
+
+
+#: Fewer shared names than this and two rigs are not taken to share a naming (ARKit has 52).
+MIN_SHARED_NAMES = 10
+
+
+def shared_names(source_names: list[str], target_names: list[str]) -> int:
+    """How many target shapes a source shape reaches by name (facemorph.names.name_matrix)."""
+    return int(name_matrix(list(source_names), list(target_names)).any(axis=1).sum())
+
+
+def match_by_names(source_names: list[str], target_names: list[str]) -> ConversionMap:
+    """The conversion matrix by name alone: ``jawOpen`` drives ``jawOpen`` (or ``JawOpen``), a whole
+    shape both halves of a target that splits it (``browInnerUp`` -> ``browInnerUp_L``, ``_R``).
+    ``ValueError`` when fewer than :data:`MIN_SHARED_NAMES` target shapes are reached."""
+    a = name_matrix(list(source_names), list(target_names))
+    reached = int(a.any(axis=1).sum())
+    if reached < MIN_SHARED_NAMES:
+        raise ValueError(f"names: only {reached} target shapes share a name with the source's (expected at least "
+                         f"{MIN_SHARED_NAMES}); solve the map from geometry (--auto) or examples instead")
+    unused = [n for n, used in zip(source_names, a.any(axis=0), strict=True) if not used]
+    log.info("match by name: %d target shapes reached; %d source shapes without a counterpart (%s)",
+             reached, len(unused), ", ".join(unused[:4]) + (" ..." if len(unused) > 4 else ""))
+    return ConversionMap(list(source_names), list(target_names), a, None,
+                         comment=f"by name: {reached} target shapes share a name with the source's")
 
 
 def match_by_examples(source_weights: ArrayLike, target_weights: ArrayLike, source_names: list[str],

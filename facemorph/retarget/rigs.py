@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from ..blendshapes.model import BlendshapeModel
 from ..files import load_npz
 from ..meshio import UNIT_TO_CM, guess_units, read_mesh
+from ..names import name_key
 from ..session import Session
 from .correspondence import (
     ibug68_indices,
@@ -33,6 +34,7 @@ from .transfer import DeformationTransfer
 
 log = logging.getLogger(__name__)
 
+TONGUE_KEY = name_key("tongueOut")
 MESH_SUFFIXES = (".obj", ".obj.gz", ".ply", ".off", ".stl", ".glb", ".gltf")
 
 
@@ -179,9 +181,16 @@ def retarget_session(session: Session, cmap: ConversionMap, target: BlendshapeMo
         log.info("retarget: %d target shapes are not in the map and stay at 0", len(missing))
     cmap = cmap.aligned_to(session.model.names, list(target.names))
     weights = cmap.apply(session.weights)
+    # a target tongue shape that no source shape drives takes the landmark network's tongue score
+    tongue = [i for i, n in enumerate(target.names) if name_key(n) == TONGUE_KEY and not cmap.matrix[i].any()]
+    if tongue and session.tongue_out is not None:
+        weights[:, tongue] = np.clip(np.nan_to_num(session.tongue_out), 0.0, 1.0)[:, None]
     weights[~session.found] = np.nan
     prov = {**session.provenance, "retarget": provenance or {}}
+    # what describes the capture stays (timing, pose, fit errors, gaze, the network's scores); the
+    # per-group errors and the eyeball centres belong to the source's face and are dropped
     return Session(target, session.timestamps, session.found, weights, session.pose, session.rms_mm,
                    session.max_mm, session.sse_cm2, np.full((session.n_frames, len(target.group_names)), np.nan),
                    session.added_at, session.neutral_frames, session.settings, prov, session.image_size,
-                   signal_mm=session.signal_mm)
+                   signal_mm=session.signal_mm, arkit=session.arkit, tongue_out=session.tongue_out,
+                   gaze=session.gaze, gaze_rest=session.gaze_rest, arkit_rest=session.arkit_rest)

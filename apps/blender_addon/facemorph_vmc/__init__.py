@@ -93,12 +93,17 @@ class Receiver:
 
 
 def apply_values(obj, values: dict[str, float]) -> int:
-    """Set the named shape keys of ``obj`` (missing names are ignored); returns keys set."""
+    """Set the named shape keys of ``obj`` (missing names are ignored); returns keys set.
+
+    Names match exactly, else case-insensitively: ARKit's own spelling is ``eyeBlinkLeft`` and many
+    avatars name their keys ``EyeBlinkLeft`` (VRM perfect-sync clips)."""
     keys = obj.data.shape_keys.key_blocks if obj is not None and obj.data.shape_keys else {}
+    folded = {k.name.lower(): k for k in keys} if keys else {}
     n = 0
     for name, value in values.items():
-        if name in keys:
-            keys[name].value = min(max(value, 0.0), 1.0)
+        key = keys[name] if name in keys else folded.get(name.lower())
+        if key is not None:
+            key.value = min(max(value, 0.0), 1.0)
             n += 1
     return n
 

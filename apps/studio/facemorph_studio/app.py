@@ -28,7 +28,11 @@ log = logging.getLogger("facemorph.studio")
 
 LEFT_W, RIGHT_W, STATUS_H = 330, 330, 26
 VIDEO_H, PLOT_H, BAR_W = 250, 210, 64
-MAX_ROWS = 60  # blendshape rows made up front (the model's default shape cap)
+#: blendshape rows made up front: the ARKit rig's 51 and the default cap of 60 correctives
+MAX_ROWS = 51 + 60
+VIEW_LABEL = "captured (error colour)            model"
+#: The adapted template, drawn beside a soloed named shape (RGB in [0, 1]): a cooler grey than the model.
+TEMPLATE_GREY = (0.70, 0.74, 0.82)
 #: Horizontal offset (cm) between the captured mesh and the model in the 3D view.
 SIDE_BY_SIDE_CM = 19.0
 CAMERA_FOV_DEG = 30.0
@@ -46,7 +50,7 @@ def _o3d():
 
 class StudioWindow:
     def __init__(self, engine_factory, settings, screenshot: Path | None, quit_after: float | None,
-                 settings_file: Path | None) -> None:
+                 settings_file: Path | None, solo: str | None = None) -> None:
         o3d, gui, rendering = _o3d()
         self.o3d, self.gui, self.rendering = o3d, gui, rendering
         self.settings = settings
@@ -59,6 +63,7 @@ class StudioWindow:
         self._display_times: list[float] = []
         self._last_plot = 0.0
         self._solo: int | None = None
+        self._solo_name = solo  # a shape to solo once the model has it (--solo)
         self._names_shown: list[str] = []
         self._t_open = time.monotonic()
         self._shot_done = False
@@ -95,7 +100,7 @@ class StudioWindow:
         w.add_child(self.bar)
         self.readout = gui.Label("hover over the captured mesh")
         w.add_child(self.readout)
-        self.view_labels = gui.Label("captured (error colour)            model")
+        self.view_labels = gui.Label(VIEW_LABEL)
         w.add_child(self.view_labels)
 
         # right: controls and the blendshape list
@@ -320,17 +325,35 @@ class StudioWindow:
                 w = snap.group_weights[g][:, None]  # the soft weight as colour: grey 0 -> orange 1
                 colours = (1 - w) * np.array([0.72, 0.72, 0.75]) + w * np.array([1.0, 0.45, 0.05])
             self._mesh("captured", snap.captured - shift, snap.faces, colours)
-        model = snap.model
+        model, model_colours, template, label = snap.model, None, None, VIEW_LABEL
         if model is not None and self._solo is not None and eng.current_model() is not None:
             m = eng.current_model()
             if self._solo < m.n_shapes:
                 w = np.zeros(m.n_shapes)
                 w[self._solo] = 1.0
                 model = m.evaluate(w)
+                # a named shape beside its adapted template: the personal shape coloured by how far
+                # each vertex has moved from the template's version, on the error scale
+                template = eng.template_shape(self._solo)
+                name = m.names[self._solo]
+                if template is not None:
+                    model_colours = error_colours(np.linalg.norm(model - template, axis=1))
+                    label = f"captured (error colour)      {name} (colour: distance to template)      template"
+                else:
+                    label = f"captured (error colour)      {name} (solo)"
         if model is not None:
             self._mesh("model", model + np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0]), snap.faces,
-                       np.full((len(model), 3), 0.78))
-        if snap.retarget is not None:
+                       np.full((len(model), 3), 0.78) if model_colours is None else model_colours)
+        if label != self.view_labels.text:
+            self.view_labels.text = label
+        if template is not None:
+            if not self._framed[1]:
+                self._setup_camera(self._aspect, True)
+            self._mesh("template", template + np.array([SIDE_BY_SIDE_CM * 1.5, 0.0, 0.0]), snap.faces,
+                       np.full((len(template), 3), TEMPLATE_GREY))
+        elif self.scene.scene.has_geometry("template"):
+            self.scene.scene.remove_geometry("template")
+        if snap.retarget is not None and template is None:
             if not self._framed[1]:
                 self._setup_camera(self._aspect, True)
             rv = snap.retarget
@@ -373,6 +396,9 @@ class StudioWindow:
 
     def _update_rows(self, snap) -> None:
         names = snap.names
+        if self._solo_name is not None and self._solo_name in names:
+            self._on_solo(names.index(self._solo_name))
+            self._solo_name = None
         if names != self._names_shown:
             for i, (h, name, *_) in enumerate(self.rows):
                 h.visible = i < len(names)
@@ -556,6 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quit-after", type=float, default=None, help="quit after this many seconds")
     p.add_argument("--settings", type=Path, default=None, help="settings TOML (default: the user's config)")
     p.add_argument("--no-realtime", action="store_true", help="process files as fast as possible")
+    p.add_argument("--solo", default=None, metavar="NAME",
+                   help="show this shape alone (a named shape beside its adapted template), as the S button does")
     return p
 
 
@@ -585,7 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return None
         return StudioEngine(args.input, settings, callback, realtime=not args.no_realtime)
 
-    win = StudioWindow(factory, settings, args.screenshot, args.quit_after, args.settings)
+    win = StudioWindow(factory, settings, args.screenshot, args.quit_after, args.settings, args.solo)
 
     def ticker() -> None:  # the quit timer must fire even when no frame arrives
         while not win._shot_done:
