@@ -378,17 +378,28 @@ def cmd_render(args: argparse.Namespace) -> int:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         raise UserError(f"--size: expected WxH in pixels, got {args.size!r}") from None
+    if args.max_mm is not None and not args.max_mm > 0:
+        raise UserError(f"--max-mm: expected > 0 mm, got {args.max_mm}")
+    out = Path(args.output)
+    # one .png is the shapes sheet; frames go to an .mp4 or a folder, never to a path named like a file
+    view = args.view or ("shapes" if out.suffix.lower() == ".png" else "error")
+    if view != "shapes" and out.suffix.lower() not in ("", ".mp4"):
+        raise UserError(f"{out}: --view {view} writes frames: give OUT.mp4 or a folder (a .png is for --view shapes)")
+    session = Session.load(args.session)
+    if view == "error" and session.metric is None:
+        raise UserError(f"{args.session}: the error view needs the captured landmarks, which this session did not "
+                        "keep: capture with --keep-landmarks, or render --view model or -o shapes.png")
     bar = _progress(None, "render")
     target = None
     if args.target_model:
         from .retarget.rigs import load_rig
 
         target = load_rig(args.target_model)
-    paths = render_session(Session.load(args.session), args.output, args.view, _parse_slice(args.frames), (w, h),
-                           target=target)
+    paths = render_session(session, out, view, _parse_slice(args.frames), (w, h), target=target,
+                           scale_mm=args.max_mm, colour_map=args.colour_map)
     bar.close()
-    summary = {"view": args.view, "written": len(paths), "output": str(args.output)}
-    _emit(args, summary, f"rendered {args.view} -> {args.output} ({len(paths)} file(s))")
+    summary = {"view": view, "written": len(paths), "output": str(out)}
+    _emit(args, summary, f"rendered {view} -> {out} ({len(paths)} file(s))")
     return 0
 
 
@@ -681,8 +692,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("render", help="offscreen renders of a session: error, model, shapes or retarget")
     p.add_argument("session")
-    p.add_argument("-o", "--output", required=True, help="OUT.mp4, a folder for PNGs, or shapes.png")
-    p.add_argument("--view", choices=("error", "model", "shapes", "retarget"), default="error")
+    p.add_argument("-o", "--output", required=True,
+                   help="OUT.mp4 or a folder for the frames' PNGs; a .png: the shapes sheet")
+    p.add_argument("--view", choices=("error", "model", "shapes", "retarget"), default=None,
+                   help="default: shapes for a .png output, else error (needs --keep-landmarks at capture)")
+    from .render import COLOUR_MAPS
+
+    p.add_argument("--max-mm", type=float, default=None,
+                   help="top of the colour scale, mm (default: twice the take's threshold for errors; the "
+                        "median shape's peak motion for the shapes sheet)")
+    p.add_argument("--colour-map", choices=COLOUR_MAPS, default=COLOUR_MAPS[0], help="matplotlib colour map")
     p.add_argument("--target-model", default=None, help="for --view retarget: a rig with the session's shape names")
     p.add_argument("--frames", help="A:B frame range")
     p.add_argument("--size", default="480x360", help="WxH pixels")

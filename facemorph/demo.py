@@ -350,7 +350,7 @@ def run_demo(out: Path, on_progress=None) -> dict:
     import cv2
 
     from .capture import CaptureSettings, capture
-    from .render import MeshRenderer, contact_sheet, error_image
+    from .render import MeshRenderer, frame_error_image, shapes_sheet
 
     out = Path(out)
     (out / "renders").mkdir(parents=True, exist_ok=True)
@@ -370,16 +370,12 @@ def run_demo(out: Path, on_progress=None) -> dict:
     for name, i in frames.items():
         if not session.found[i]:
             continue
-        recon = model.evaluate(np.nan_to_num(session.weights[i].astype(np.float64)))
-        err = np.linalg.norm(session.metric[i] - recon, axis=1)
-        img = error_image(renderer, session.metric[i], model.faces, err,
-                          f"frame {i} ({name}): RMS {session.rms_mm[i]:.2f} mm")
+        img = frame_error_image(session, i, renderer, title=f"frame {i} ({name}): RMS {session.rms_mm[i]:.2f} mm")
         path = out / "renders" / f"error_{i:04d}_{name}.png"
         cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         wrote.append(path)
     if model.n_shapes:
-        sheet = contact_sheet(renderer, model.neutral, model.faces,
-                              model.neutral + model.effective_deltas(), model.names)
+        sheet = shapes_sheet(session, renderer)
         cv2.imwrite(str(out / "shapes.png"), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
         wrote.append(out / "shapes.png")
     summary = session.summary()

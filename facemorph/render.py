@@ -14,8 +14,11 @@ Two back ends draw the same picture (perspective camera, headlight Lambert shadi
 Choose with ``MeshRenderer(backend=...)`` or ``FACEMORPH_RENDERER=open3d``. Open3D types
 (Vector3dVector, int32 faces) appear only in this module.
 
-Error colours follow the paper's Figure 11: dark blue at 0 to bright red at ``ERROR_SCALE_CM``
-(1 cm) or more, through the jet colour map, with a colour bar.
+Error colours: per-vertex error on a scale from 0 to ``scale_mm``, by default twice the take's
+generation threshold (:func:`error_scale_mm`: 2 mm for the default 1 mm), so the errors a real fit
+leaves (0.2-0.5 mm) are seen; the paper's Figure 11 ran 0-10 mm, where every vertex is dark blue.
+The colour map is matplotlib's: ``turbo`` by default (a perceptually ordered rainbow), ``viridis``,
+or the paper's ``jet``. The colour bar is labelled in mm and marks the threshold.
 """
 
 from __future__ import annotations
@@ -29,8 +32,12 @@ from numpy.typing import NDArray
 
 log = logging.getLogger(__name__)
 
-#: Error at which the colour scale saturates (cm): the paper's Figure 11.
-ERROR_SCALE_CM = 1.0
+#: The error scale's top, as a multiple of the generation threshold: a miss at the threshold is mid-scale.
+ERROR_SCALE_THRESHOLDS = 2.0
+#: The scale when no threshold is known (mm): twice the default 1 mm threshold.
+DEFAULT_ERROR_SCALE_MM = 2.0
+#: matplotlib colour maps offered for errors, the default first.
+COLOUR_MAPS = ("turbo", "viridis", "jet")
 BACKGROUND = (1.0, 1.0, 1.0, 1.0)
 DEFAULT_SIZE = (480, 360)
 POST_PROCESSING = True
@@ -39,27 +46,55 @@ CAMERA_FOV_DEG = 30.0
 CAMERA_DISTANCE_CM = 45.0
 
 
-def error_colours(error_cm: NDArray[np.floating], scale_cm: float = ERROR_SCALE_CM) -> NDArray[np.float64]:
-    """(n, 3) RGB in [0, 1] for per-vertex errors (cm): jet from dark blue (0) to bright red (>= scale)."""
+def error_scale_mm(threshold_mm: float | None) -> float:
+    """The default top of the error scale (mm): :data:`ERROR_SCALE_THRESHOLDS` times the threshold."""
+    if threshold_mm is None or not np.isfinite(threshold_mm) or threshold_mm <= 0:
+        return DEFAULT_ERROR_SCALE_MM
+    return ERROR_SCALE_THRESHOLDS * float(threshold_mm)
+
+
+def _check_scale(scale_mm: float, colour_map: str) -> None:
+    if not (np.isfinite(scale_mm) and scale_mm > 0):
+        raise ValueError(f"scale_mm: expected > 0 mm, got {scale_mm}")
+    if colour_map not in COLOUR_MAPS:
+        raise ValueError(f"colour_map: expected one of {COLOUR_MAPS}, got {colour_map!r}")
+
+
+def error_colours(error_cm: NDArray[np.floating], scale_mm: float = DEFAULT_ERROR_SCALE_MM,
+                  colour_map: str = COLOUR_MAPS[0]) -> NDArray[np.float64]:
+    """(n, 3) RGB in [0, 1] for per-vertex errors ``error_cm`` (n,) in cm: the colour map from 0 to
+    ``scale_mm`` (mm; larger errors take the top colour). NaN counts as 0."""
     from matplotlib import colormaps
 
-    u = np.clip(np.nan_to_num(np.asarray(error_cm, np.float64), nan=0.0) / scale_cm, 0.0, 1.0)
-    return colormaps["jet"](u)[:, :3]
+    _check_scale(scale_mm, colour_map)
+    u = np.clip(np.nan_to_num(np.asarray(error_cm, np.float64), nan=0.0) * 10.0 / scale_mm, 0.0, 1.0)
+    return colormaps[colour_map](u)[..., :3]
 
 
-def colour_bar(height: int, width: int = 70, scale_cm: float = ERROR_SCALE_CM) -> NDArray[np.uint8]:
-    """A vertical colour bar image (height, width, 3) RGB uint8, labelled in mm, 0 at the bottom."""
+def colour_bar(height: int, width: int = 70, scale_mm: float = DEFAULT_ERROR_SCALE_MM,
+               threshold_mm: float | None = None, colour_map: str = COLOUR_MAPS[0]) -> NDArray[np.uint8]:
+    """A vertical colour bar image (height, width, 3) RGB uint8, 0 at the bottom, labelled in mm, with
+    the threshold marked (a black tick and "thr") when it is on the scale."""
     import cv2
 
     bar = np.full((height, width, 3), 255, np.uint8)
     top, bottom = 14, height - 14
     vals = np.linspace(1.0, 0.0, bottom - top)
-    bar[top:bottom, 6:24] = (error_colours(vals * scale_cm, scale_cm) * 255).astype(np.uint8)[:, None, :]
+    bar[top:bottom, 6:24] = (error_colours(vals * scale_mm / 10.0, scale_mm, colour_map) * 255
+                             ).astype(np.uint8)[:, None, :]
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    marked = threshold_mm is not None and 0 < threshold_mm <= scale_mm
+    y_thr = round(bottom - threshold_mm / scale_mm * (bottom - top)) if marked else -100
     for frac in (0.0, 0.5, 1.0):
         y = int(bottom - frac * (bottom - top))
-        label = f"{frac * scale_cm * 10:.0f}{'+' if frac == 1.0 else ''} mm"
-        cv2.putText(bar, label, (27, min(max(y + 4, 10), height - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        if abs(y - y_thr) < 12 and frac < 1.0:
+            continue  # the threshold's own label takes its place
+        label = f"{frac * scale_mm:.3g}{'+' if frac == 1.0 else ''} mm"
+        cv2.putText(bar, label, (27, min(max(y + 4, 10), height - 4)), font, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
+    if marked:
+        cv2.line(bar, (2, y_thr), (27, y_thr), (0, 0, 0), 2)
+        cv2.putText(bar, f"{threshold_mm:.3g} thr", (27, min(max(y_thr + 4, 10), height - 4)), font, 0.33, (0, 0, 0),
+                    1, cv2.LINE_AA)
     return bar
 
 
@@ -98,6 +133,20 @@ def vertex_normals(v: NDArray[np.float64], f: NDArray[np.int64]) -> NDArray[np.f
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def project_points(points: NDArray[np.floating], size: tuple[int, int], eye: NDArray[np.floating],
+                   centre: NDArray[np.floating], fov_deg: float = CAMERA_FOV_DEG
+                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Image positions (p, 2) px (x right, y down, origin at the top-left corner) and depths (p,) cm of
+    points (p, 3) cm seen by the renders' pinhole camera at ``eye`` looking at ``centre`` (+y up), an
+    image ``size`` (w, h) px with a vertical field of view ``fov_deg``."""
+    w, h = size
+    rot = look_at(np.asarray(eye, np.float64), np.asarray(centre, np.float64), np.array([0.0, 1.0, 0.0]))
+    cam = (np.asarray(points, np.float64) - eye) @ rot.T  # camera frame, looking down -z
+    depth = -cam[:, 2]
+    fpx = (h / 2) / np.tan(np.radians(fov_deg) / 2)
+    return np.stack([w / 2 + fpx * cam[:, 0] / depth, h / 2 - fpx * cam[:, 1] / depth], axis=1), depth
+
+
 def rasterize(vertices: NDArray[np.float64], faces: NDArray[np.int64], colours: NDArray[np.float64],
               size: tuple[int, int], eye: NDArray[np.float64], centre: NDArray[np.float64],
               fov_deg: float = CAMERA_FOV_DEG, background: tuple[float, ...] = BACKGROUND) -> NDArray[np.uint8]:
@@ -106,10 +155,7 @@ def rasterize(vertices: NDArray[np.float64], faces: NDArray[np.int64], colours: 
 
     w, h = size[0] * SUPERSAMPLE, size[1] * SUPERSAMPLE
     rot = look_at(eye, centre, np.array([0.0, 1.0, 0.0]))
-    cam = (vertices - eye) @ rot.T  # camera frame, looking down -z
-    depth = -cam[:, 2]
-    fpx = (h / 2) / np.tan(np.radians(fov_deg) / 2)
-    px = np.stack([w / 2 + fpx * cam[:, 0] / depth, h / 2 - fpx * cam[:, 1] / depth], axis=1)
+    px, depth = project_points(vertices, (w, h), eye, centre, fov_deg)
     normals = vertex_normals(vertices, faces) @ rot.T
     light = np.clip(normals[:, 2], 0.0, 1.0)  # headlight along the view direction
     shade = colours * (AMBIENT + DIFFUSE * light)[:, None]
@@ -190,39 +236,123 @@ class MeshRenderer:
 
 
 def error_image(renderer: MeshRenderer, vertices: NDArray[np.floating], faces: NDArray[np.integer],
-                error_cm: NDArray[np.floating], title: str = "") -> NDArray[np.uint8]:
-    """The mesh coloured by per-vertex error, with the colour bar at the right and a title."""
+                error_cm: NDArray[np.floating], title: str = "", scale_mm: float = DEFAULT_ERROR_SCALE_MM,
+                threshold_mm: float | None = None, colour_map: str = COLOUR_MAPS[0]) -> NDArray[np.uint8]:
+    """The mesh coloured by per-vertex error (cm) on a 0-``scale_mm`` scale, with the colour bar (the
+    threshold marked) at the right and a title."""
     import cv2
 
-    img = renderer.render(vertices, faces, error_colours(error_cm))
-    out = np.hstack([img, colour_bar(img.shape[0])])
+    img = renderer.render(vertices, faces, error_colours(error_cm, scale_mm, colour_map))
+    out = np.hstack([img, colour_bar(img.shape[0], scale_mm=scale_mm, threshold_mm=threshold_mm,
+                                     colour_map=colour_map)])
     if title:
         cv2.putText(out, title, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
     return out
 
 
+#: The shapes sheet: arrows drawn at the vertices that move more than this share of the sheet's scale,
+#: at most SHEET_ARROWS per tile, each SHEET_ARROW_GAIN times the motion (its true length is the colour).
+SHEET_ARROW_SHARE = 0.3
+SHEET_ARROWS = 40
+SHEET_ARROW_GAIN = 2.0
+
+
+def shape_scale_mm(deltas: NDArray[np.floating]) -> float:
+    """The shapes sheet's one displacement scale (mm): the median over shapes of each one's largest
+    vertex motion, so that most shapes reach the scale's upper half and the largest (jawOpen's ~4 cm)
+    saturate rather than darken the rest."""
+    peak = np.linalg.norm(np.asarray(deltas, np.float64), axis=2).max(axis=1) * 10.0
+    peak = peak[peak > 0]
+    return nice_ceiling(float(np.median(peak))) if len(peak) else 1.0
+
+
+def nice_ceiling(x: float) -> float:
+    """The smallest of 1, 2, 2.5, 5 times a power of ten that is >= ``x`` > 0 (a scale's label)."""
+    exp = 10.0 ** np.floor(np.log10(x))
+    return float(next(m * exp for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * exp >= x * (1 - 1e-9)))
+
+
 def contact_sheet(renderer: MeshRenderer, neutral: NDArray[np.floating], faces: NDArray[np.integer],
-                  shapes: NDArray[np.floating], names: list[str], columns: int = 6) -> NDArray[np.uint8]:
-    """The neutral and every shape at weight 1 (``shapes`` (k, n, 3) full positions), labelled, in a grid."""
+                  deltas: NDArray[np.floating], names: list[str], captions: list[str] | None = None,
+                  scale_mm: float | None = None, colour_map: str = COLOUR_MAPS[0],
+                  columns: int = 6) -> NDArray[np.uint8]:
+    """Every shape drawn on the neutral (n, 3) cm, coloured by its displacement magnitude on one
+    shared scale (``scale_mm``, default :func:`shape_scale_mm`), with arrows where it moves most
+    (exaggerated :data:`SHEET_ARROW_GAIN` times), labelled with its name and a caption (group, peak
+    weight); ``deltas`` (k, n, 3) cm (effective: group weights applied). A colour bar ends the sheet."""
     import cv2
 
-    centre = np.asarray(neutral).mean(axis=0)
+    d = np.asarray(deltas, np.float64)
+    scale = shape_scale_mm(d) if scale_mm is None else float(scale_mm)
+    _check_scale(scale, colour_map)
+    v0 = np.asarray(neutral, np.float64)
+    centre = v0.mean(axis=0)
+    eye = centre + np.array([0.0, 0.0, CAMERA_DISTANCE_CM])
+    base, _ = project_points(v0, renderer.size, eye, centre)
+    font = cv2.FONT_HERSHEY_SIMPLEX
     tiles = []
-    for verts, name in [(neutral, "neutral"), *zip(shapes, names, strict=True)]:
-        img = renderer.render(verts, faces, centre=centre)
-        cv2.putText(img, name[:28], (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (20, 20, 20), 1, cv2.LINE_AA)
+    for j, name in enumerate(names):
+        mag = np.linalg.norm(d[j], axis=1)  # cm
+        img = renderer.render(v0, faces, error_colours(mag, scale, colour_map), centre=centre)
+        moving = np.flatnonzero(mag * 10.0 > SHEET_ARROW_SHARE * scale)
+        moving = moving[np.argsort(-mag[moving])][:SHEET_ARROWS]
+        tip, _ = project_points(v0[moving] + SHEET_ARROW_GAIN * d[j, moving], renderer.size, eye, centre)
+        for a, b in zip(base[moving], tip, strict=True):
+            cv2.arrowedLine(img, tuple(round(x) for x in a), tuple(round(x) for x in b), (20, 20, 20), 1,
+                            cv2.LINE_AA, tipLength=0.25)
+        cv2.putText(img, name[:30], (6, 16), font, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+        line = f"peak {mag.max() * 10:.1f} mm" + (f"  {captions[j]}" if captions else "")
+        cv2.putText(img, line[:48], (6, 32), font, 0.36, (70, 70, 70), 1, cv2.LINE_AA)
         tiles.append(img)
     h, w = tiles[0].shape[:2]
     rows = -(-len(tiles) // columns)
-    sheet = np.full((rows * h, min(columns, len(tiles)) * w, 3), 255, np.uint8)
+    cols = min(columns, len(tiles))
+    bar = colour_bar(h, 70, scale, None, colour_map)
+    cv2.putText(bar, "motion", (2, h - 2), font, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
+    sheet = np.full((rows * h, cols * w + bar.shape[1], 3), 255, np.uint8)
     for i, tile in enumerate(tiles):
         r, c = divmod(i, columns)
         sheet[r * h : (r + 1) * h, c * w : (c + 1) * w] = tile
+    sheet[:h, cols * w :] = bar
     return sheet
 
 
+def shapes_sheet(session, renderer: MeshRenderer | None = None, scale_mm: float | None = None,
+                 colour_map: str = COLOUR_MAPS[0]) -> NDArray[np.uint8]:
+    """The contact sheet of a session's (or a model's) shapes, each captioned with its vertex group
+    and, for a session, its peak weight in the take."""
+    model = getattr(session, "model", session)
+    if not model.n_shapes:
+        raise ValueError("the model has no blendshapes to show")
+    groups = [model.group_names[g] for g in model.shape_group]
+    weights = getattr(session, "weights", None)
+    peaks = None
+    if weights is not None and np.isfinite(weights).any():
+        peaks = np.nanmax(np.where(np.isfinite(weights), weights, 0.0), axis=0)
+    captions = [f"{g}" + ("" if peaks is None else f", take peak {p:.2f}") for g, p in
+                zip(groups, peaks if peaks is not None else [None] * len(groups), strict=True)]
+    return contact_sheet(renderer or MeshRenderer(), model.neutral, model.faces, model.effective_deltas(),
+                         model.names, captions, scale_mm, colour_map)
+
+
+def frame_error_image(session, i: int, renderer: MeshRenderer, scale_mm: float | None = None,
+                      colour_map: str = COLOUR_MAPS[0], title: str | None = None) -> NDArray[np.uint8]:
+    """Frame ``i`` of a session with its metric landmarks (``--keep-landmarks``): the captured mesh
+    coloured by the fit's per-vertex error, on a 0-``scale_mm`` scale (default twice the take's
+    threshold) with the threshold marked."""
+    if session.metric is None:
+        raise ValueError("the error view needs the captured landmarks: capture with --keep-landmarks")
+    threshold = (session.settings or {}).get("threshold_mm")
+    scale = error_scale_mm(threshold) if scale_mm is None else float(scale_mm)
+    recon = session.model.evaluate(np.nan_to_num(session.weights[i].astype(np.float64)))
+    err = np.linalg.norm(session.metric[i] - recon, axis=1)
+    title = f"frame {i}: RMS {session.rms_mm[i]:.2f} mm" if title is None else title
+    return error_image(renderer, session.metric[i], session.model.faces, err, title, scale, threshold, colour_map)
+
+
 def render_session(session, output, view: str = "error", frames: slice | None = None,
-                   size: tuple[int, int] = DEFAULT_SIZE, backend: str | None = None, target=None) -> list:
+                   size: tuple[int, int] = DEFAULT_SIZE, backend: str | None = None, target=None,
+                   scale_mm: float | None = None, colour_map: str = COLOUR_MAPS[0]) -> list:
     """``facemorph render``: error-coloured frames, model reconstructions or the shapes contact sheet.
 
     ``output`` ending in ``.mp4`` gets a video; anything else is a folder of PNGs. ``view="error"``
@@ -242,10 +372,7 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
     renderer = MeshRenderer(size, backend)
     out = Path(output)
     if view == "shapes":
-        if not model.n_shapes:
-            raise ValueError("the session's model has no blendshapes to show")
-        shapes = model.neutral + model.effective_deltas()
-        sheet = contact_sheet(renderer, model.neutral, model.faces, shapes, model.names)
+        sheet = shapes_sheet(session, renderer, scale_mm, colour_map)
         path = out if out.suffix == ".png" else out / "shapes.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
@@ -279,9 +406,7 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
                 # frame the target by its height (the default camera frames an 18 cm face)
                 img = renderer.render(tv, target.faces, eye=(0.0, 0.0, CAMERA_DISTANCE_CM * np.ptp(tv[:, 1]) / 18.0))
             elif view == "error":
-                err = np.linalg.norm(session.metric[i] - recon, axis=1)
-                title = f"frame {i}: RMS {session.rms_mm[i]:.2f} mm"
-                img = error_image(renderer, session.metric[i], model.faces, err, title)
+                img = frame_error_image(session, int(i), renderer, scale_mm, colour_map)
             else:
                 img = renderer.render(recon, model.faces)
             if video:

@@ -50,6 +50,10 @@ class StudioSettings:
     width: int = 1280
     height: int = 800
     last_input: str = ""
+    #: top of the error colour scale, mm; 0: twice the threshold (facemorph.render.error_scale_mm)
+    error_scale_mm: float = 0.0
+    #: matplotlib colour map of the error colours: turbo, viridis or jet (facemorph.render.COLOUR_MAPS)
+    colour_map: str = "turbo"
 
     def capture_overrides(self) -> dict[str, Any]:
         return {"threshold_mm": self.threshold_mm, "policy": self.policy, "groups": self.groups,
@@ -83,6 +87,13 @@ def load_settings(path: str | Path | None = None) -> StudioSettings:
         if not ok:
             raise doc.error(f"{key} must be {want.__name__}, got {type(value).__name__} {value!r}", key)
         values[key] = value
+    from .render import COLOUR_MAPS
+
+    if values.get("colour_map", "turbo") not in COLOUR_MAPS:
+        raise doc.error(f"colour_map must be one of {COLOUR_MAPS}, got {values['colour_map']!r}", "colour_map")
+    if values.get("error_scale_mm", 0.0) < 0:
+        raise doc.error(f"error_scale_mm must be >= 0 mm (0: twice the threshold), got {values['error_scale_mm']}",
+                        "error_scale_mm")
     return StudioSettings(**values)
 
 

@@ -15,7 +15,7 @@ import pytest
 from facemorph.capture import CaptureSettings, capture
 from facemorph.cli import main
 from facemorph.demo import make_demo_clip, run_demo, write_clip
-from facemorph.render import ERROR_SCALE_CM, MeshRenderer, error_colours, error_image
+from facemorph.render import DEFAULT_ERROR_SCALE_MM, MeshRenderer, error_colours, error_image
 from facemorph.session import Session
 from facemorph.sources import Frame, FrameSource
 
@@ -210,22 +210,37 @@ def test_demo_writes_its_outputs(tmp_path):
 
 def test_render_colours_match_the_error_scale():
     from facemorph.canonical import load_canonical_face
+    from facemorph.render import COLOUR_MAPS, colour_bar, error_scale_mm
 
+    assert error_scale_mm(1.0) == pytest.approx(2.0) and error_scale_mm(None) == pytest.approx(DEFAULT_ERROR_SCALE_MM)
     face = load_canonical_face()
     renderer = MeshRenderer((240, 180))
-    # left half of the face 0 error, right half saturated
-    err = np.where(face.vertices[:, 0] > 0, 2 * ERROR_SCALE_CM, 0.0)
-    img = error_image(renderer, face.vertices, face.faces, err)
+    # the subject's left half 4 mm off (beyond a 2 mm scale), the right half 0
+    err = np.where(face.vertices[:, 0] > 0, 0.4, 0.0)
+    img = error_image(renderer, face.vertices, face.faces, err, scale_mm=2.0, threshold_mm=1.0, colour_map="jet")
     face_img = img[:, :240]
     blue = (face_img[..., 2] > 100) & (face_img[..., 0] < 40)
     red = (face_img[..., 0] > 100) & (face_img[..., 2] < 40)
     # subject's left (+x) is on the image's right: red on the right half, blue on the left
     assert red[:, 120:].sum() > 1000 and blue[:, :120].sum() > 1000
     assert red[:, :110].sum() < 50 and blue[:, 130:].sum() < 50
-    assert np.allclose(error_colours(np.array([0.0]))[0], [0, 0, 0.5], atol=0.01)  # dark blue at 0
-    assert error_colours(np.array([5.0]))[0, 0] > 0.45  # red at and beyond the scale
+    assert np.allclose(error_colours(np.array([0.0]), 2.0, "jet")[0], [0, 0, 0.5], atol=0.01)  # dark blue at 0
+    assert error_colours(np.array([0.5]), 2.0, "jet")[0, 0] > 0.45  # red at and beyond the scale
+    # the scale serves the data: a 0.3 mm miss is mid-scale on 0.6 mm, the bottom colour on the paper's 10 mm
+    for cmap in COLOUR_MAPS:
+        low = error_colours(np.array([0.0]), 1.0, cmap)[0]
+        mid = np.abs(error_colours(np.array([0.03]), 0.6, cmap)[0] - low).sum()
+        assert mid > 0.9 and mid > 4 * np.abs(error_colours(np.array([0.03]), 10.0, cmap)[0] - low).sum(), cmap
     bar = img[:, 240:]
     assert (bar[..., 0] > 100).any() and (bar[..., 2] > 100).any()  # the colour bar is drawn
+    marked = colour_bar(300, 64, 2.0, 1.0)
+    unmarked = colour_bar(300, 64, 2.0, None)
+    tick = np.flatnonzero((marked[:, 2:6] < 30).all(axis=(1, 2)))  # the black threshold tick, left of the bar
+    assert len(tick) and abs(tick.mean() - 150) < 4 and not (unmarked[:, 2:6] < 30).all(axis=(1, 2)).any()
+    with pytest.raises(ValueError, match="scale_mm"):
+        error_colours(np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="colour_map"):
+        error_colours(np.zeros(3), 1.0, "rainbow")
 
 
 def test_cli_capture_info_fit_render(demo_clip, tmp_path, capsys):

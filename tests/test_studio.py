@@ -51,6 +51,12 @@ def test_settings_round_trip_and_errors(tmp_path):
     path.write_text("threshold_mm = 1.0\n\nauto_generate = 3\n")
     with pytest.raises(ValueError, match="line 3: auto_generate must be bool"):
         load_settings(path)
+    path.write_text("colour_map = 'rainbow'\n")
+    with pytest.raises(ValueError, match="line 1: colour_map must be one of"):
+        load_settings(path)
+    path.write_text("error_scale_mm = -1.0\n")
+    with pytest.raises(ValueError, match="error_scale_mm must be >= 0"):
+        load_settings(path)
     path.write_text("threshold_mm = [\n")
     with pytest.raises(ValueError, match="TOML syntax error"):
         load_settings(path)
@@ -146,6 +152,8 @@ def test_studio_window_screenshot(tmp_path):
     session = _session(300).save(tmp_path / "s.npz")
     shot = tmp_path / "shot.png"
     env_cfg = tmp_path / "studio.toml"
+    # the paper's jet on a 0-15 mm scale: the offset half at the top colour (red), the other dark blue
+    save_settings(StudioSettings(colour_map="jet", error_scale_mm=10 * KNOWN_ERROR_CM), env_cfg)
     cmd = [XVFB, "-a", "-s", "-screen 0 1280x800x24", sys.executable, "-m", "facemorph.cli", "studio", str(session),
            "--screenshot", str(shot), "--quit-after", "5", "--settings", str(env_cfg)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
@@ -244,3 +252,16 @@ def test_studio_solo_shows_the_template_beside_the_personal_shape(tmp_path):
     r, b = view[..., 0], view[..., 2]
     warm = (r > 120) & (r > 1.5 * b)
     assert warm[:, view.shape[1] // 3 : 2 * view.shape[1] // 3].mean() > 0.002
+
+
+@pytest.mark.skipif(XVFB is None, reason="xvfb-run is not installed (scripts/install_system_packages.sh)")
+def test_studio_screenshot_of_nothing_is_an_error(tmp_path):
+    """A screenshot waits for the meshes; when the engine fails there are none: no file, exit 2."""
+    bad = tmp_path / "broken.npz"
+    bad.write_bytes(_session().save(tmp_path / "s.npz").read_bytes()[:2000])
+    shot = tmp_path / "never.png"
+    cmd = [XVFB, "-a", "-s", "-screen 0 1280x800x24", sys.executable, "-m", "facemorph.cli", "studio", str(bad),
+           "--screenshot", str(shot), "--quit-after", "1", "--settings", str(tmp_path / "studio.toml")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 2 and not shot.exists()
+    assert "broken.npz" in proc.stderr.splitlines()[-1]

@@ -27,12 +27,14 @@ import numpy as np
 log = logging.getLogger("facemorph.studio")
 
 LEFT_W, RIGHT_W, STATUS_H = 330, 330, 26
-VIDEO_H, PLOT_H, BAR_W = 250, 210, 64
+VIDEO_H, PLOT_H, BAR_W, BAR_H = 250, 210, 64, 300
 #: blendshape rows made up front: the ARKit rig's 51 and the default cap of 60 correctives
 MAX_ROWS = 51 + 60
 VIEW_LABEL = "captured (error colour)            model"
-#: The adapted template, drawn beside a soloed named shape (RGB in [0, 1]): a cooler grey than the model.
-TEMPLATE_GREY = (0.70, 0.74, 0.82)
+#: --screenshot: display frames with the meshes before the shot (the compositor shows a frame late),
+#: and how long past --quit-after it waits for them before giving up with an error.
+SHOT_SETTLE_FRAMES = 3
+SCREENSHOT_TIMEOUT_S = 120.0
 #: Horizontal offset (cm) between the captured mesh and the model in the 3D view.
 SIDE_BY_SIDE_CM = 19.0
 CAMERA_FOV_DEG = 30.0
@@ -67,6 +69,8 @@ class StudioWindow:
         self._names_shown: list[str] = []
         self._t_open = time.monotonic()
         self._shot_done = False
+        self._frames_drawn = 0  # display frames that showed the meshes (the screenshot waits for them)
+        self.failure: str | None = None
 
         app = gui.Application.instance
         self.window = w = app.create_window("facemorph studio", settings.width, settings.height)
@@ -94,9 +98,8 @@ class StudioWindow:
         self.mat = rendering.MaterialRecord()
         self.mat.shader = "defaultLit"
         w.add_child(self.scene)
-        from facemorph.render import colour_bar
-
-        self.bar = gui.ImageWidget(o3d.geometry.Image(np.ascontiguousarray(colour_bar(300, BAR_W))))
+        self.bar = gui.ImageWidget(o3d.geometry.Image(np.full((BAR_H, BAR_W, 3), 255, np.uint8)))
+        self._bar_key: tuple | None = None  # (scale mm, threshold mm, colour map) the bar shows
         w.add_child(self.bar)
         self.readout = gui.Label("hover over the captured mesh")
         w.add_child(self.readout)
@@ -167,6 +170,21 @@ class StudioWindow:
         self.filter.double_value = self.settings.filter_min_cutoff
         self.filter.set_on_value_changed(lambda v: self._command("filter", float(v)))
         grid.add_child(self.filter)
+        grid.add_child(gui.Label("Error scale (mm)"))
+        self.scale = gui.Slider(gui.Slider.DOUBLE)
+        self.scale.set_limits(0.0, 10.0)
+        self.scale.double_value = self.settings.error_scale_mm
+        self.scale.set_on_value_changed(lambda v: self._set_setting("error_scale_mm", float(v)))
+        grid.add_child(self.scale)
+        grid.add_child(gui.Label("Colours"))
+        self.colours = gui.Combobox()
+        from facemorph.render import COLOUR_MAPS
+
+        for name in COLOUR_MAPS:
+            self.colours.add_item(name)
+        self.colours.selected_text = self.settings.colour_map
+        self.colours.set_on_selection_changed(lambda text, i: self._set_setting("colour_map", text))
+        grid.add_child(self.colours)
         grid.add_child(gui.Label("Policy"))
         self.policy = gui.Combobox()
         for p in ("default", "paper"):
@@ -182,7 +200,7 @@ class StudioWindow:
         self.groups.set_on_selection_changed(lambda text, i: self._set_setting("groups", text))
         grid.add_child(self.groups)
         r.add_child(grid)
-        note = self._caption("Policy and groups apply to the next capture.")
+        note = self._caption("Error scale 0: twice the threshold. Policy and groups apply to the next capture.")
         r.add_child(note)
 
         row = gui.Horiz(0.25 * em)
@@ -251,7 +269,7 @@ class StudioWindow:
         self.scene.frame = gui.Rect(cx, r.y + 28, cw, main_h - 28 - 30)
         self._aspect = cw / max(main_h - 58, 1)
         self._setup_camera(self._aspect, getattr(self, "_framed", (0, False))[1])
-        self.bar.frame = gui.Rect(cx + cw - BAR_W - 4, r.y + 40, BAR_W, 300)
+        self.bar.frame = gui.Rect(cx + cw - BAR_W - 4, r.y + 40, BAR_W, BAR_H)
         self.readout.frame = gui.Rect(cx + 8, r.y + main_h - 28, cw - 16, 26)
         self.status.frame = gui.Rect(r.x + 8, r.y + main_h, w - 16, STATUS_H)
 
@@ -315,32 +333,40 @@ class StudioWindow:
             return
         if snap.image is not None:
             self.video.update_image(o3d.geometry.Image(np.ascontiguousarray(snap.image)))
-        from facemorph.render import error_colours
+        from facemorph.render import colour_bar, error_colours, error_scale_mm
 
+        scale = self.settings.error_scale_mm or error_scale_mm(snap.threshold_mm)
+        cmap = self.settings.colour_map
+        key = (round(scale, 3), round(snap.threshold_mm, 3), cmap)
+        if key != self._bar_key:  # the bar follows the slider, the threshold and the colour map
+            self._bar_key = key
+            bar = colour_bar(BAR_H, BAR_W, scale, snap.threshold_mm, cmap)
+            self.bar.update_image(o3d.geometry.Image(np.ascontiguousarray(bar)))
         if snap.captured is not None and snap.error_cm is not None:
             shift = np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0])
-            colours = error_colours(snap.error_cm)
+            colours = error_colours(snap.error_cm, scale, cmap)
             g = self.paint_group.selected_index
             if self.paint.checked and snap.group_weights is not None and 0 <= g < len(snap.group_weights):
                 w = snap.group_weights[g][:, None]  # the soft weight as colour: grey 0 -> orange 1
                 colours = (1 - w) * np.array([0.72, 0.72, 0.75]) + w * np.array([1.0, 0.45, 0.05])
             self._mesh("captured", snap.captured - shift, snap.faces, colours)
-        model, model_colours, template, label = snap.model, None, None, VIEW_LABEL
+        model, model_colours, template, template_colours, label = snap.model, None, None, None, VIEW_LABEL
         if model is not None and self._solo is not None and eng.current_model() is not None:
             m = eng.current_model()
             if self._solo < m.n_shapes:
                 w = np.zeros(m.n_shapes)
                 w[self._solo] = 1.0
                 model = m.evaluate(w)
-                # a named shape beside its adapted template: the personal shape coloured by how far
-                # each vertex has moved from the template's version, on the error scale
+                # as the shapes sheet draws it: each vertex coloured by how far it moves, on one scale
+                # for the model's shapes; a named shape beside its adapted template, on the same scale
+                motion = self._motion_scale(m)
+                model_colours = error_colours(np.linalg.norm(model - m.neutral, axis=1), motion, cmap)
                 template = eng.template_shape(self._solo)
                 name = m.names[self._solo]
+                label = f"captured (error colour)      {name}: motion 0-{motion:g} mm"
                 if template is not None:
-                    model_colours = error_colours(np.linalg.norm(model - template, axis=1))
-                    label = f"captured (error colour)      {name} (colour: distance to template)      template"
-                else:
-                    label = f"captured (error colour)      {name} (solo)"
+                    template_colours = error_colours(np.linalg.norm(template - m.neutral, axis=1), motion, cmap)
+                    label += "      its template"
         if model is not None:
             self._mesh("model", model + np.array([SIDE_BY_SIDE_CM / 2, 0.0, 0.0]), snap.faces,
                        np.full((len(model), 3), 0.78) if model_colours is None else model_colours)
@@ -350,7 +376,7 @@ class StudioWindow:
             if not self._framed[1]:
                 self._setup_camera(self._aspect, True)
             self._mesh("template", template + np.array([SIDE_BY_SIDE_CM * 1.5, 0.0, 0.0]), snap.faces,
-                       np.full((len(template), 3), TEMPLATE_GREY))
+                       template_colours)
         elif self.scene.scene.has_geometry("template"):
             self.scene.scene.remove_geometry("template")
         if snap.retarget is not None and template is None:
@@ -361,6 +387,8 @@ class StudioWindow:
             placed = (rv - rv.mean(axis=0)) * (22.0 / size) + [SIDE_BY_SIDE_CM * 1.5 + 4, 0, 0]
             self._mesh("retarget", placed, snap.retarget_faces, np.full((len(rv), 3), 0.85))
         self._last_snap = snap
+        if snap.captured is not None or model is not None:
+            self._frames_drawn += 1
         self._update_rows(snap)
         if now - self._last_plot > 1.0 / PLOT_HZ:
             self._last_plot = now
@@ -393,6 +421,16 @@ class StudioWindow:
         if scene.has_geometry(name):
             scene.remove_geometry(name)
         scene.add_geometry(name, mesh, self.mat)
+
+    def _motion_scale(self, model) -> float:
+        """The model's one motion scale (mm) for solo views (facemorph.render.shape_scale_mm), kept
+        while the model's shapes stay the same."""
+        from facemorph.render import shape_scale_mm
+
+        key = (id(model), model.n_shapes)
+        if getattr(self, "_motion_key", None) != key:
+            self._motion_key, self._motion = key, shape_scale_mm(model.effective_deltas())
+        return self._motion
 
     def _update_rows(self, snap) -> None:
         names = snap.names
@@ -546,7 +584,22 @@ class StudioWindow:
     # --- screenshot and exit --------------------------------------------------------------------------------
 
     def _maybe_screenshot(self) -> None:
-        if self.quit_after is None or self._shot_done or time.monotonic() - self._t_open < self.quit_after:
+        """``--quit-after``: quit once that long has passed. With ``--screenshot`` the shot also waits
+        for the meshes: a cold first start (Filament's shaders, the driver's caches) can take longer
+        than the wait, and a shot of an empty view says nothing. If no frame with the meshes comes
+        within :data:`SCREENSHOT_TIMEOUT_S` more, the app quits with an error instead."""
+        if self.quit_after is None or self._shot_done:
+            return
+        waited = time.monotonic() - self._t_open
+        if waited < self.quit_after:
+            return
+        if self.screenshot is not None and self.engine is not None and self._frames_drawn < SHOT_SETTLE_FRAMES:
+            if waited < self.quit_after + SCREENSHOT_TIMEOUT_S and self.engine.error is None:
+                return
+            self.failure = (f"--screenshot: no frame with the meshes was drawn in {waited:.0f} s"
+                            if self.engine.error is None else f"--screenshot: {self.engine.error}")
+            self._shot_done = True
+            self.window.close()
             return
         self._shot_done = True
         if self.screenshot is not None:
@@ -578,8 +631,10 @@ class StudioWindow:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="facemorph studio", description="the facemorph studio (Open3D GUI)")
     p.add_argument("input", nargs="?", default=None, help="cam:N, a clip, an image folder, or a session .npz")
-    p.add_argument("--screenshot", type=Path, default=None, help="save a screenshot of the window (PNG)")
-    p.add_argument("--quit-after", type=float, default=None, help="quit after this many seconds")
+    p.add_argument("--screenshot", type=Path, default=None,
+                   help="save a screenshot of the window (PNG) and quit: once --quit-after has passed (default "
+                        "5 s with --screenshot) and the meshes are drawn (an error if they are not within 120 s more)")
+    p.add_argument("--quit-after", type=float, default=None, help="quit after this many seconds (default: never)")
     p.add_argument("--settings", type=Path, default=None, help="settings TOML (default: the user's config)")
     p.add_argument("--no-realtime", action="store_true", help="process files as fast as possible")
     p.add_argument("--solo", default=None, metavar="NAME",
@@ -628,7 +683,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if eng is not None:
         eng.stop()
     code = 0
-    if eng is not None and eng.error is not None:
+    if win.failure is not None:
+        print(f"facemorph studio: error: {win.failure}", file=sys.stderr)
+        code = 2
+    elif eng is not None and eng.error is not None:
         print(f"facemorph studio: error: {eng.error}", file=sys.stderr)
         code = 2
     # Everything is saved by now (settings in on_close; sessions only on export). Filament's static
