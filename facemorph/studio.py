@@ -382,11 +382,22 @@ class StudioEngine:
             self.on_snapshot()
 
     def _play_session(self) -> None:
+        from .playback import SessionVideo, find_source, projected_reconstruction
         from .session import Session
 
         s = Session.load(self.source)
         self.session = s
         model = s.model
+        source = find_source(s, self.source)
+        video = SessionVideo(s, source) if source is not None else None
+        recorded = (s.provenance or {}).get("input", "?")
+        if video is not None:
+            status = f"playback with {source.name}" + ("" if s.landmarks is not None else
+                                                       " (the model's fit drawn: no landmarks kept)")
+        else:
+            status = f"playback: no video ({recorded} not found)"
+        if s.metric is None:
+            status += "; no landmarks kept: the model is shown as captured"
         added = s.timestamps[s.added_at[s.added_at < s.n_frames]] if len(s.added_at) else np.zeros(0)
         t_prev = None
         i = 0
@@ -405,17 +416,17 @@ class StudioEngine:
                 err = np.linalg.norm(captured - recon, axis=1)
             if found and np.isfinite(s.rms_mm[i]):
                 self._history.append((float(s.timestamps[i]), float(s.rms_mm[i])))
+            image = video.frame_at(float(s.timestamps[i])) if video is not None else None
             lm = s.landmarks[i] if s.landmarks is not None else None
-            image = None
-            if lm is not None:
+            if lm is None and image is not None and found:
+                lm = projected_reconstruction(s, i)
+            if image is None and lm is not None:
                 w, h = s.image_size if s.image_size[0] else (640, 480)
                 image = np.full((h, w, 3), 40, np.uint8)
             self._publish(i, float(s.timestamps[i]), image, lm, captured if captured is not None else recon,
                           recon, err if err is not None else (np.zeros(model.n_vertices) if found else None),
                           np.nan_to_num(s.weights[i]) if found else np.zeros(model.n_shapes), list(model.names),
-                          added, "playback" + ("" if s.metric is not None else " (no landmarks kept: "
-                                               "the model is shown)"),
-                          s.gaze[i] if s.gaze is not None and found else None)
+                          added, status, s.gaze[i] if s.gaze is not None and found else None)
             if not self._wait_if_paused():
                 break
             if self.realtime and t_prev is not None:

@@ -265,3 +265,46 @@ def test_studio_screenshot_of_nothing_is_an_error(tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 2 and not shot.exists()
     assert "broken.npz" in proc.stderr.splitlines()[-1]
+
+
+def test_playback_shows_the_source_video_in_step(tmp_path):
+    """A played session shows its recorded input, frame by frame, with the fit drawn over it; a
+    session whose input is gone says so."""
+    from dataclasses import replace
+
+    from facemorph.playback import SessionVideo, find_source, projected_reconstruction
+    from facemorph.preview import VideoWriter
+
+    frames = 60
+    clip = tmp_path / "take.mp4"
+    with VideoWriter(clip, 30.0, (640, 480)) as writer:
+        for i in range(frames):  # each frame's grey level is its index x 4: which frame is shown is readable
+            writer.write(np.full((480, 640, 3), 4 * i, np.uint8))
+    pose = np.tile(np.eye(4), (frames, 1, 1))
+    pose[:, 2, 3] = -50.0  # the face 50 cm in front of the camera
+    session = replace(_session(frames), pose=pose, provenance={"input": str(clip)})
+    video = SessionVideo(session, find_source(session))
+    for i in (0, 17, 42, 5):  # forward, then back (a loop reopens the file)
+        assert abs(float(video.frame_at(session.timestamps[i]).mean()) - 4 * i) < 3, i
+    lm = projected_reconstruction(session, 10)
+    assert lm.shape == (468, 3) and (np.abs(lm[:, :2] - [320, 240]) < 240).all()  # around the image centre
+    # beside the session when the recorded path is gone
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (moved / "take.mp4").write_bytes(clip.read_bytes())
+    path = replace(session, provenance={"input": "/gone/take.mp4"}).save(moved / "s.npz")
+    assert find_source(Session.load(path), path) == moved / "take.mp4"
+    eng = StudioEngine(str(path), realtime=False).start()
+    try:
+        _wait(lambda: eng.latest() is not None and eng.latest().image is not None)
+        snap = eng.latest()
+        assert snap.status.startswith("playback with take.mp4") and snap.image.shape[2] == 3
+    finally:
+        eng.stop()
+    (moved / "take.mp4").unlink()
+    eng = StudioEngine(str(path), realtime=False).start()
+    try:
+        _wait(lambda: eng.latest() is not None)
+        assert "no video (/gone/take.mp4 not found)" in eng.latest().status
+    finally:
+        eng.stop()

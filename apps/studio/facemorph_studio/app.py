@@ -26,8 +26,9 @@ import numpy as np
 
 log = logging.getLogger("facemorph.studio")
 
-LEFT_W, RIGHT_W, STATUS_H = 330, 330, 26
+LEFT_W, RIGHT_W, STATUS_H = 330, 370, 26
 VIDEO_H, PLOT_H, BAR_W, BAR_H = 250, 210, 64, 300
+SCROLLBAR_EM = 1.6  # the right panel's right margin, in font heights
 #: blendshape rows made up front: the ARKit rig's 51 and the default cap of 60 correctives
 MAX_ROWS = 51 + 60
 VIEW_LABEL = "captured (error colour)            model"
@@ -107,7 +108,9 @@ class StudioWindow:
         w.add_child(self.view_labels)
 
         # right: controls and the blendshape list
-        self.right = gui.ScrollableVert(0.3 * em, gui.Margins(0.5 * em, 0.5 * em, 0.5 * em, 0.5 * em))
+        # the right margin leaves room for the scroll bar that a long shape list brings (else it covers the
+        # last column: the delete buttons and the dropdown arrows)
+        self.right = gui.ScrollableVert(0.3 * em, gui.Margins(0.5 * em, 0.5 * em, SCROLLBAR_EM * em, 0.5 * em))
         self._build_controls()
         w.add_child(self.right)
 
