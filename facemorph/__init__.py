@@ -9,6 +9,6 @@ vertices ``(n, 3) float64``, faces ``(m, 3) int64``, deltas ``(k, n, 3) float64`
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["__version__"]

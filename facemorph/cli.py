@@ -337,31 +337,39 @@ def cmd_export(args: argparse.Namespace) -> int:
     if fmt is None:
         raise UserError(f"{out}: give an output ending in .glb, .gltf, .csv, .usd or .usda, "
                         "or --format obj with a folder")
+    if args.fps is not None and not args.fps > 0:
+        raise UserError(f"--fps: expected > 0 frames/s, got {args.fps}")
+    if fmt in ("csv", "livelink", "usd") and session is None:
+        raise UserError(f"{args.session}: a model has no animation to write as {fmt}; give a session")
+    material = None
+    if args.texture == "neutral-frame":
+        if session is None:
+            raise UserError(f"{args.session}: --texture neutral-frame needs a session (its video and pose)")
+        from .export.material import neutral_frame_texture
+
+        material = neutral_frame_texture(session, args.session)
+    if session is not None and args.fps is not None:
+        from .export.animation import resampled_session
+
+        session = resampled_session(session, float(args.fps))
+    _make_parent(out if fmt != "obj" else out / "x")
     if fmt == "glb":
         if session is None or args.shapes_only:
-            write_glb(out, model)
+            write_glb(out, model, material=material)
         else:
-            times = session.timestamps
-            if args.fps:
-                times = np.arange(session.n_frames) / float(args.fps)
-            write_glb(out, model, session.weights, times, session.pose, "STEP" if args.step else "LINEAR",
-                      session.gaze, session.eye_centres)
+            write_glb(out, model, session.weights, session.timestamps, session.pose, "STEP" if args.step else "LINEAR",
+                      session.gaze, session.eye_centres, material)
         written = [out]
-    elif fmt in ("csv", "livelink"):
-        if session is None:
-            raise UserError(f"{args.session}: a model has no animation to write as CSV; give a session")
-        if fmt == "livelink":
-            from .export.livelink import write_livelink_csv
+    elif fmt == "livelink":
+        from .export.livelink import write_livelink_csv
 
-            written = [write_livelink_csv(out, session, args.fps)]
-        else:
-            written = [write_csv(out, session)]
+        written = [write_livelink_csv(out, session, args.fps)]
+    elif fmt == "csv":
+        written = [write_csv(out, session)]
     elif fmt == "usd":
-        if session is None:
-            raise UserError(f"{args.session}: USD export takes a session (the animation)")
         from .export.usd import write_usd
 
-        written = [write_usd(out, session, args.fps)]
+        written = [write_usd(out, session, args.fps, material)]
     else:
         written = write_obj_shapes(out, model)
     summary = {"format": fmt, "written": [str(p) for p in written], "blendshapes": model.n_shapes,
@@ -643,13 +651,22 @@ def build_parser() -> argparse.ArgumentParser:
     _add_source_args(p)
     p.set_defaults(func=cmd_capture)
 
-    p = sub.add_parser("export", help="a session or model to GLB (glTF 2.0), CSV or OBJ")
+    p = sub.add_parser("export", help="a session or model to GLB/glTF, CSV, Live Link Face CSV, USD or OBJ")
     p.add_argument("session", help="SESSION.npz or MODEL.npz")
-    p.add_argument("-o", "--output", required=True, help="OUT.glb, OUT.csv, or a folder with --format obj")
+    p.add_argument("-o", "--output", required=True,
+                   help="OUT.glb, OUT.gltf, OUT.csv, OUT.usd, OUT.usda, or a folder with --format obj "
+                        "(missing folders are made)")
     p.add_argument("--format", choices=("glb", "csv", "obj", "livelink", "usd"),
-                   help="default: from the output's suffix; livelink: Live Link Face CSV (ARKit-named shapes)")
+                   help="default: from the output's suffix; livelink: Live Link Face CSV (ARKit-named shapes); "
+                        "obj: a neutral and one mesh per shape")
     p.add_argument("--shapes-only", action="store_true", help="GLB without the animation")
-    p.add_argument("--fps", type=float, help="resample times to this rate (default: the session's timestamps)")
+    p.add_argument("--fps", type=float,
+                   help="resample the animation to this rate over the same duration: weights linearly, head "
+                        "rotations by slerp, gaps held (default: the session's own frames)")
+    p.add_argument("--texture", choices=("none", "neutral-frame"), default="none",
+                   help="GLB/USD texture: neutral-frame projects the source video's neutral frame onto the face "
+                        "(the video must be where the session recorded it, or beside the session); default: a "
+                        "plain skin material")
     p.add_argument("--step", action="store_true", help="STEP interpolation instead of LINEAR")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)

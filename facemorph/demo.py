@@ -327,7 +327,7 @@ def plot_error(session, path: Path, threshold_mm: float) -> Path:
         ax.plot(t[added], signal[added], "v", color="#e67e22", ms=5, label="shape added")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("RMS error (mm)")
-    ax.set_title(f"{session.model.n_shapes} blendshapes generated")
+    ax.set_title(session.shapes_line())
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -122,10 +122,37 @@ class Session:
     def n_frames(self) -> int:
         return len(self.timestamps)
 
+    @property
+    def retargeted(self) -> bool:
+        """The session drives another rig (``facemorph retarget``): its model is the target's."""
+        return "retarget" in (self.provenance or {})
+
+    def shape_counts(self) -> dict[str, int]:
+        """``named``: the ARKit rig's shapes; ``correctives``: the generated shapes the model kept;
+        ``added``: the shapes the generator added during the take (merging and pruning keep fewer).
+        A retargeted session's shapes are the target's: all ``named`` 0, nothing added."""
+        from .blendshapes.template import rig_group
+
+        g = rig_group(self.model)
+        named = int((np.asarray(self.model.shape_group) == g).sum()) if g is not None else 0
+        added = 0 if self.retargeted else len(self.added_at)
+        return {"named": named, "correctives": self.model.n_shapes - named, "added": added}
+
+    def shapes_line(self) -> str:
+        """The shape counts in words: "51 ARKit shapes + 10 correctives (12 added, 10 kept)"."""
+        c = self.shape_counts()
+        if self.retargeted:
+            return f"{self.model.n_shapes} target shapes"
+        kept = f"{c['correctives']} kept" if c["added"] != c["correctives"] else "all kept"
+        what = "correctives" if c["named"] else "generated shapes"
+        head = f"{c['named']} ARKit shapes + " if c["named"] else ""
+        return f"{head}{c['correctives']} {what} ({c['added']} added, {kept})"
+
     def summary(self) -> dict[str, Any]:
         ok = self.found & np.isfinite(self.rms_mm)
         rms = self.rms_mm[ok]
         return {"frames": self.n_frames, "faces_found": int(self.found.sum()), "blendshapes": self.model.n_shapes,
+                **{f"shapes_{k}": v for k, v in self.shape_counts().items()},
                 "rms_mm_median": round(float(np.median(rms)), 4) if rms.size else None,
                 "rms_mm_p95": round(float(np.quantile(rms, 0.95)), 4) if rms.size else None}
 
@@ -210,15 +237,27 @@ class Session:
         lines = [
             f"session: {self.n_frames} frames ({dur:.1f} s), {s['faces_found']} with a face",
             f"input: {p.get('input', '?')}  ({self.image_size[0]}x{self.image_size[1]})",
-            f"model: {self.model.n_shapes} blendshapes on {self.model.n_vertices} vertices, "
-            f"groups {', '.join(self.model.group_names)}",
-            f"fit RMS: median {s['rms_mm_median']} mm, p95 {s['rms_mm_p95']} mm",
-            f"shapes added at frames: {', '.join(str(int(i)) for i in self.added_at[:20])}"
-            + (" ..." if len(self.added_at) > 20 else ""),
-            f"settings: policy {self.settings.get('policy', '?')}, "
-            f"threshold {self.settings.get('threshold_mm', '?')} mm",
-            f"facemorph {p.get('facemorph_version', '?')}, created {p.get('created', '?')}",
         ]
+        if self.retargeted:
+            how = p.get("retarget") or {}
+            method = how.get("solved") or (f"map {how['map']}" if "map" in how else "?")
+            lines += [
+                f"retargeted onto a {self.model.n_shapes}-shape rig ({self.model.n_vertices} vertices) by "
+                f"{method}; the weights drive the target's shapes",
+                f"the capture's own fit (on the source model): RMS median {s['rms_mm_median']} mm, "
+                f"p95 {s['rms_mm_p95']} mm",
+            ]
+        else:
+            lines += [
+                f"model: {self.shapes_line()} on {self.model.n_vertices} vertices, "
+                f"groups {', '.join(self.model.group_names)}",
+                f"fit RMS: median {s['rms_mm_median']} mm, p95 {s['rms_mm_p95']} mm",
+                f"shapes added at frames: {', '.join(str(int(i)) for i in self.added_at[:20])}"
+                + (" ..." if len(self.added_at) > 20 else "") if len(self.added_at) else "no shape added",
+                f"settings: rig {self.settings.get('rig', 'none')}, policy {self.settings.get('policy', '?')}, "
+                f"threshold {self.settings.get('threshold_mm', '?')} mm",
+            ]
+        lines.append(f"facemorph {p.get('facemorph_version', '?')}, created {p.get('created', '?')}")
         if self.model.n_shapes:
             used = np.nanmax(np.where(np.isfinite(self.weights), self.weights, 0), axis=0) if self.n_frames else []
             pairs = zip(self.model.names, used, strict=True)

@@ -283,8 +283,7 @@ class StudioEngine:
             elif gen is None:
                 log.info("studio: %s waits for the neutral", name)
             elif name == "add_shape" and cap.last_metric is not None:
-                gen.add_from_frame(cap.last_metric, args[0] if args else None)
-                gen.added_at.append(len(cap._rows) - 1)
+                gen.add_from_frame(cap.last_metric, args[0] if args else None, at=len(cap._rows) - 1)
             elif name == "delete" and 0 <= int(args[0]) < gen.model.n_shapes:
                 gen.remove_shapes([int(args[0])])
             elif name == "merge":

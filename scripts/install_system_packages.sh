@@ -4,8 +4,9 @@
 #   libvulkan1 mesa-vulkan-drivers   software rendering (Filament on llvmpipe) for Open3D
 #   xvfb                             the app tests run the Open3D window under a virtual display
 #   nodejs npm (only without a node)  the Khronos glTF-Validator for the export tests
+#   chromium                         three.js plays the exported GLB in a real (headless) browser
 set -euo pipefail
-packages=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers xvfb)
+packages=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers xvfb chromium)
 command -v node >/dev/null 2>&1 && command -v npm >/dev/null 2>&1 || packages+=(nodejs npm)
 missing=()
 for p in "${packages[@]}"; do

@@ -203,7 +203,7 @@ def test_paper_policy_defining_behaviour(face):
     big = face.vertices + fields["jaw_open"]
     gen.step(big, 1)
     # one shape per vertex group, each the frame's full delta
-    assert gen.model.n_shapes == 3 and gen.added_at == [1]
+    assert gen.model.n_shapes == 3 and gen.added_at == [1, 1, 1]  # one entry per shape
     assert sorted(gen.model.shape_group.tolist()) == [0, 1, 2]
     for d in gen.model.deltas:
         assert np.allclose(d, big - face.vertices)

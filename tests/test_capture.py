@@ -254,7 +254,9 @@ def test_cli_capture_info_fit_render(demo_clip, tmp_path, capsys):
     assert main(["capture", str(path), "-o", str(out)]) == 2  # exists: refuses without --resume/--force
     assert "exists" in capsys.readouterr().err
     assert main(["info", str(out)]) == 0
-    assert "blendshapes" in capsys.readouterr().out
+    import re
+
+    assert re.search(r"51 ARKit shapes \+ \d+ correctives \(\d+ added", capsys.readouterr().out)
     refit = tmp_path / "refit.npz"
     assert main(["fit", str(out), str(path), "-o", str(refit), "--max-frames", "60", "--json"]) == 0
     fitted = Session.load(refit)
@@ -356,3 +358,18 @@ def test_a_capture_speaks_arkit_everywhere(demo_clip, demo_session, tmp_path, ca
                  str(tmp_path / "r2.npz"), "--by-name", "--auto"]) == 2
     err = capsys.readouterr().err
     assert "one way to match" in err and len(err.splitlines()) == 1
+
+
+def test_export_textured_by_the_neutral_frame(demo_session, tmp_path):
+    from facemorph.export import read_glb
+
+    _, path = demo_session
+    out = tmp_path / "textured.glb"
+    assert main(["export", str(path), "-o", str(out), "--texture", "neutral-frame"]) == 0
+    back = read_glb(out)
+    tex, uv = back["texture"], back["texcoords"]
+    assert back["material"]["textured"] and uv.shape == (468, 2) and (uv >= 0).all() and (uv <= 1).all()
+    # the nose tip (vertex 1) samples the lit, warm skin of the photo
+    h, w = tex.shape[:2]
+    nose = tex[int(uv[1, 1] * (h - 1)), int(uv[1, 0] * (w - 1))].astype(int)
+    assert nose.sum() > 250 and nose[0] > nose[2]  # lit, warmer than blue

@@ -306,3 +306,122 @@ def test_vmc_bundle_has_eye_bones():
     assert np.allclose(bones["LeftEye"][:3], centres[0] * 0.01, atol=1e-6)
     got = Rotation.from_quat(bones["RightEye"][3:]).as_matrix()
     assert np.allclose(got, gaze_rotation(gaze[1, 0], gaze[1, 1]), atol=1e-6)
+
+
+def test_every_face_has_a_real_material(tmp_path):
+    """Not glTF's default (fully metallic, black without an environment map): a non-metallic skin in
+    GLB and USD, and a texture with its coordinates when one is given."""
+    from pxr import Usd, UsdShade
+
+    from facemorph.export.material import Material, projected_texture, skin_material
+    from facemorph.export.usd import write_usd
+
+    s = _session()
+    back = read_glb(write_glb(tmp_path / "plain.glb", s.model, s.weights, s.timestamps, s.pose))
+    mat = back["material"]
+    assert mat["metallic"] == 0.0 and 0.3 <= mat["roughness"] <= 0.9 and not mat["textured"]
+    r, g, b, a = mat["base_colour"]
+    assert r > g > b > 0.1 and a == 1.0  # a warm skin tone, linear RGB
+    assert validate(tmp_path / "plain.glb")["numErrors"] == 0
+    # a texture: a gradient image projected onto the face's x, y
+    image = np.zeros((200, 300, 3), np.uint8)
+    image[..., 0] = np.linspace(0, 255, 300, dtype=np.uint8)[None]
+    image[..., 1] = np.linspace(0, 255, 200, dtype=np.uint8)[:, None]
+    v = s.model.neutral
+    px = np.c_[150 + 10 * v[:, 0], 100 - 10 * v[:, 1]]  # 10 px per cm, y down
+    material = projected_texture(image, px)
+    path = write_glb(tmp_path / "textured.glb", s.model, s.weights, s.timestamps, s.pose, material=material)
+    report = validate(path)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    back = read_glb(path)
+    assert back["material"]["textured"] and back["material"]["base_colour"] == [1.0, 1.0, 1.0, 1.0]
+    assert np.allclose(back["texcoords"], material.texcoords, atol=1e-6)
+    assert np.array_equal(back["texture"], material.texture)  # PNG: lossless
+    # the texture coordinates point at the image where each vertex was projected
+    tex = back["texture"]
+    h, w = tex.shape[:2]
+    u, vv = back["texcoords"][:, 0] * (w - 1), back["texcoords"][:, 1] * (h - 1)
+    x0 = px[:, 0].min() - 0.08 * np.ptp(px[:, 0])
+    want_r = np.interp(px[:, 0], [0, 299], [0, 255])
+    assert np.abs(tex[vv.round().astype(int), u.round().astype(int), 0] - want_r).max() < 6, x0
+    # USD: a UsdPreviewSurface, the texture beside the file, st flipped to USD's convention
+    usd = write_usd(tmp_path / "take.usda", s, fps=30.0, material=material)
+    stage = Usd.Stage.Open(str(usd))
+    bound, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath("/Face/Mesh")).ComputeBoundMaterial()
+    surface = UsdShade.Shader(stage.GetPrimAtPath(f"{bound.GetPath()}/surface"))
+    assert surface.GetInput("metallic").Get() == 0.0
+    assert (tmp_path / "take_texture.png").exists()
+    plain = write_usd(tmp_path / "plain.usda", s, fps=30.0)
+    stage = Usd.Stage.Open(str(plain))
+    bound, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath("/Face/Mesh")).ComputeBoundMaterial()
+    colour = UsdShade.Shader(stage.GetPrimAtPath(f"{bound.GetPath()}/surface")).GetInput("diffuseColor").Get()
+    assert np.allclose(tuple(colour), skin_material().base_colour, atol=1e-6)
+    with pytest.raises(ValueError, match="texture, texcoords"):
+        Material(texture=image)
+    with pytest.raises(ValueError, match="roughness"):
+        Material(roughness=2.0)
+    with pytest.raises(ValueError, match=r"material\.texcoords"):
+        write_glb(tmp_path / "bad.glb", s.model, material=projected_texture(image, px[:100]))
+
+
+def test_export_fps_resamples_and_keeps_the_duration(tmp_path):
+    from facemorph.export.animation import resampled_session
+
+    s = _session()  # 40 frames at 30 fps: 1.3 s
+    path = s.save(tmp_path / "s.npz")
+    assert main(["export", str(path), "-o", str(tmp_path / "new" / "deep" / "t.csv"), "--fps", "10"]) == 0
+    rows = list(csv.reader((tmp_path / "new" / "deep" / "t.csv").open()))[1:]
+    times = np.array([float(r[0]) for r in rows])
+    assert len(rows) == 14 and np.allclose(np.diff(times), 0.1) and times[-1] == pytest.approx(1.3)
+    assert main(["export", str(path), "-o", str(tmp_path / "t.glb"), "--fps", "10"]) == 0
+    back = read_glb(tmp_path / "t.glb")
+    assert len(back["times"]) == 14 and back["times"][-1] == pytest.approx(1.3, abs=1e-5)  # not stretched 3x
+    r = resampled_session(s, 10.0)
+    # weights at t = 0.1 s (frame 3 of the original, exactly on a sample) and halfway between frames
+    assert np.allclose(r.weights[1], s.weights[3], atol=1e-6)
+    r60 = resampled_session(s, 60.0)
+    assert np.allclose(r60.weights[1], (s.weights[0] + s.weights[1]) / 2, atol=1e-5)
+    # rotations by slerp: the yaw halfway between two frames is halfway
+    from scipy.spatial.transform import Rotation
+
+    yaw = Rotation.from_matrix(r60.pose[1, :3, :3]).as_euler("YXZ")[0]
+    want = np.mean([Rotation.from_matrix(s.pose[i, :3, :3]).as_euler("YXZ")[0] for i in (0, 1)])
+    assert yaw == pytest.approx(want, abs=1e-6)
+    assert not r.found[4] and r.found[5]  # t = 0.4 s is nearest the gap's frame 12, 0.5 s frame 15
+    assert main(["export", str(path), "-o", str(tmp_path / "x.csv"), "--fps", "0"]) == 2
+
+
+THREE_CHECK = ROOT / "tools" / "three_check.mjs"
+
+
+def three_js(path: Path, times: list[float]) -> dict:
+    """What three.js (GLTFLoader, AnimationMixer) shows of a GLB in headless Chromium."""
+    if not (ROOT / "tools" / "node_modules" / "three").is_dir() or shutil.which("chromium") is None:
+        pytest.fail("three.js or Chromium is not installed: run `make setup` (npm install in tools/, apt chromium)")
+    out = subprocess.run(["node", str(THREE_CHECK), str(path), ",".join(f"{t:.6f}" for t in times)],
+                         capture_output=True, text=True, timeout=180)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert out.returncode == 0 and "error" not in result, (result, out.stderr[-2000:])
+    return result
+
+
+def test_three_js_plays_the_glb_and_the_face_is_not_black(tmp_path):
+    """As the README says three.js works: in a real browser the names match, the morph influences at
+    keyframes are the file's weights, and the face renders lit (glTF's default metallic material,
+    shown for contrast, renders black under the same lights)."""
+    import pygltflib
+
+    from facemorph.export.animation import weight_track
+
+    s = _session()
+    path = write_glb(tmp_path / "take.glb", s.model, s.weights, s.timestamps, s.pose)
+    frames = [0, 3, 11, 20, 39]  # 11: inside the gap (held)
+    got = three_js(path, [float(s.timestamps[i] - s.timestamps[0]) for i in frames])
+    assert got["names"] == s.model.names
+    assert np.allclose(got["influences"], weight_track(s.weights)[frames], atol=1e-5)
+    assert got["face"]["coverage"] > 0.02 and got["face"]["luminance"] > 60, got["face"]
+    bare = pygltflib.GLTF2().load(str(path))
+    bare.meshes[0].primitives[0].material = None
+    bare.materials = []
+    bare.save(str(tmp_path / "default_material.glb"))
+    assert three_js(tmp_path / "default_material.glb", [0.0])["face"]["luminance"] < 10

@@ -171,7 +171,8 @@ class AutoGenerator:
                          if s.policy == "default" and s.smoothing > 0 and len(model.faces) else None)
         self.lip_pairs = inner_lip_pairs() if model.n_vertices == 468 else np.zeros((0, 2), np.int64)
         self.usage = np.zeros(model.n_shapes)
-        self.added_at: list[int] = []
+        self.added_at: list[int] = []  # the frame of every shape the generator added (one entry per shape)
+        self._index = -1  # the frame being grown from (step's index)
         self.generate = True
         self._counter = model.n_shapes - sum(n in self.prior for n in model.names)  # generated so far
         # reservoir of past frames (uniform sample, bounded memory) for refining the shapes
@@ -224,9 +225,13 @@ class AutoGenerator:
         self.usage = np.concatenate([self.usage, np.full(model.n_shapes - len(self.usage), 1.0)])[: model.n_shapes]
         self.model = model
 
-    def add_shape(self, delta: NDArray[np.float64], group: int, name: str | None = None) -> None:
-        """Add one shape (raw delta, cm) to the model, as is."""
+    def add_shape(self, delta: NDArray[np.float64], group: int, name: str | None = None,
+                  at: int | None = None) -> None:
+        """Add one shape (raw delta, cm) to the model, as is; ``at``: the frame it came from, recorded
+        in :attr:`added_at` (one entry per shape added)."""
         self._counter += 1
+        if at is not None:
+            self.added_at.append(int(at))
         if name is None:
             name = (f"corrective_{self._counter:03d}" if self.prior
                     else f"shape{self._counter:03d}_{self.model.group_names[group]}")
@@ -285,12 +290,13 @@ class AutoGenerator:
         w[np.ix_(others, idx)] = share * (1.0 - value)
         self._install(replace(self.model, group_weights=w))
 
-    def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None) -> int:
-        """Manual add: the frame's full delta for one group (or every group); returns shapes added."""
+    def add_from_frame(self, frame: NDArray[np.float64], group: int | None = None, at: int | None = None) -> int:
+        """Manual add: the frame's full delta for one group (or every group); returns shapes added.
+        ``at``: the frame's index (recorded in :attr:`added_at`)."""
         groups = self._generation_groups() if group is None else [group]
         raw = check_vertices("frame", frame, self.model.n_vertices) - self.model.neutral
         for g in groups:
-            self.add_shape(self._process(raw, frame), g)
+            self.add_shape(self._process(raw, frame), g, at=at)
         return len(groups)
 
     def _process(self, raw: NDArray[np.float64], frame: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -423,9 +429,8 @@ class AutoGenerator:
                     res_g = res
             else:
                 res_g = res if target is None else self.solver.fit_geometric(frame)
+            self._index = index
             changed = self._grow(frame, res_g, missed)
-            if changed:
-                self.added_at.append(index)
             if s.policy == "default" and s.refine_every and self._seen % s.refine_every == 0:
                 self.refine()
                 changed = True
@@ -461,7 +466,7 @@ class AutoGenerator:
             for g in self._generation_groups():
                 if self.n_generated() >= s.max_shapes:
                     break
-                self.add_shape(raw, g)
+                self.add_shape(raw, g, at=self._index)
                 n += 1
             return n
         missed, signal_mm = self._missed(res, frame) if missed is None else missed
@@ -480,7 +485,7 @@ class AutoGenerator:
                 continue
             if self._novelty(eff) < s.novelty or not self._make_room():
                 continue
-            self.add_shape(d, int(g))
+            self.add_shape(d, int(g), at=self._index)
             n += 1
         return n
 

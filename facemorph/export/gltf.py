@@ -5,7 +5,9 @@ frame) with child node 1 ``face`` holding the mesh, and, when the session has ga
 ``leftEye`` and 3 ``rightEye`` (the subject's sides) at the eyeball centres with animated rotations
 (``R_y(yaw) R_x(pitch)``, facemorph.gaze: identity looks along +Z; parent an eyeball mesh to them).
 The mesh has the neutral (POSITION, NORMAL, indices) and one morph target per blendshape (POSITION
-deltas with accessor min/max), with names in ``mesh.extras.targetNames``. One animation samples
+deltas with accessor min/max), with names in ``mesh.extras.targetNames``, and a real material (a
+non-metallic skin, optionally textured: facemorph.export.material), not glTF's default, which is
+fully metallic and renders black without an environment map. One animation samples
 every frame: weights (frame-major, LINEAR or STEP), the head's rotation and translation, and the
 eyes' rotations. Units: metres (facemorph's cm / 100); axes +Y up, right-handed, +Z toward the
 viewer (the face frame already is). Frames without a face hold the last pose, weights and gaze.
@@ -22,6 +24,7 @@ from ..blendshapes.model import BlendshapeModel
 from ..files import atomic_write
 from ..render import vertex_normals
 from .animation import gaze_quaternions, pose_tracks, weight_track
+from .material import Material, skin_material
 
 CM_TO_M = 0.01
 INTERPOLATIONS = ("LINEAR", "STEP")
@@ -49,13 +52,20 @@ EYE_NODES = ("leftEye", "rightEye")
 def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floating] | None = None,
               times: NDArray[np.floating] | None = None, pose: NDArray[np.floating] | None = None,
               interpolation: str = "LINEAR", gaze: NDArray[np.floating] | None = None,
-              eye_centres: NDArray[np.floating] | None = None) -> Path:
+              eye_centres: NDArray[np.floating] | None = None, material: Material | None = None) -> Path:
     """Write a GLB: the model, and when ``weights`` (T, k) and ``times`` (T,) s are given, its animation.
 
     ``pose`` (T, 4, 4) face -> camera in cm animates the head node; ``gaze`` (T, 2, 2) radians with
-    ``eye_centres`` (2, 3) cm (face frame) add the animated eye nodes.
+    ``eye_centres`` (2, 3) cm (face frame) add the animated eye nodes. ``material``
+    (facemorph.export.material; default the non-metallic skin) is the face's, with its texture
+    embedded as PNG and TEXCOORD_0 when it has one.
     """
     import pygltflib as g
+
+    material = material or skin_material()
+    if material.texcoords is not None and len(material.texcoords) != model.n_vertices:
+        raise ValueError(f"material.texcoords: expected ({model.n_vertices}, 2) for the model's vertices, "
+                         f"got {np.shape(material.texcoords)}")
 
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
@@ -81,8 +91,24 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     targets = []
     for d in model.effective_deltas():
         targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True)})
-    prim = g.Primitive(attributes=g.Attributes(POSITION=pos, NORMAL=nrm), indices=idx, mode=4,
-                       targets=targets or None)
+    attributes = g.Attributes(POSITION=pos, NORMAL=nrm)
+    pbr = g.PbrMetallicRoughness(baseColorFactor=[*map(float, material.base_colour), 1.0],
+                                 metallicFactor=float(material.metallic), roughnessFactor=float(material.roughness))
+    if material.texture is not None:
+        import cv2
+
+        attributes.TEXCOORD_0 = accessor(material.texcoords.astype(np.float32), g.VEC2, g.FLOAT, ARRAY)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(material.texture, cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise ValueError("material.texture: OpenCV could not encode it as PNG")
+        offset, length = blob.add(np.frombuffer(png.tobytes(), np.uint8))
+        gltf.bufferViews.append(g.BufferView(buffer=0, byteOffset=offset, byteLength=length))
+        gltf.images.append(g.Image(bufferView=len(gltf.bufferViews) - 1, mimeType="image/png"))
+        gltf.samplers.append(g.Sampler(magFilter=9729, minFilter=9987, wrapS=33071, wrapT=33071))
+        gltf.textures.append(g.Texture(source=0, sampler=0))
+        pbr.baseColorTexture = g.TextureInfo(index=0)
+    gltf.materials.append(g.Material(name=material.name, pbrMetallicRoughness=pbr, doubleSided=False))
+    prim = g.Primitive(attributes=attributes, indices=idx, mode=4, material=0, targets=targets or None)
     mesh = g.Mesh(name="face", primitives=[prim], extras={"targetNames": list(model.names)})
     if model.n_shapes:
         mesh.weights = [0.0] * model.n_shapes
@@ -135,19 +161,21 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     return path
 
 
-def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", shapes_only: bool = False) -> Path:
+def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", shapes_only: bool = False,
+                      material: Material | None = None) -> Path:
     """:func:`write_glb` of a :class:`~facemorph.session.Session`: its model, weights, head pose and
     gaze (``shapes_only``: the model alone)."""
     if shapes_only:
-        return write_glb(path, session.model)
+        return write_glb(path, session.model, material=material)
     return write_glb(path, session.model, session.weights, session.timestamps, session.pose, interpolation,
-                     getattr(session, "gaze", None), getattr(session, "eye_centres", None))
+                     getattr(session, "gaze", None), getattr(session, "eye_centres", None), material)
 
 
 def read_glb(path: str | Path) -> dict[str, NDArray]:
     """Arrays back from a GLB (or .gltf) written by :func:`write_glb` (cm): neutral, deltas, faces,
-    names, times, weights, rotation (x, y, z, w), translation, and with eyes ``eye_rotation`` (2, T, 4)
-    and ``eye_centres`` (2, 3)."""
+    names, times, weights, rotation (x, y, z, w), translation, with eyes ``eye_rotation`` (2, T, 4)
+    and ``eye_centres`` (2, 3), ``material`` (a dict) and, when textured, ``texcoords`` (n, 2) and
+    ``texture`` (h, w, 3) RGB uint8."""
     import pygltflib as g
 
     gltf = g.GLTF2().load(str(path))
@@ -155,7 +183,7 @@ def read_glb(path: str | Path) -> dict[str, NDArray]:
         gltf.convert_buffers(g.BufferFormat.BINARYBLOB)
     blob = gltf.binary_blob()
     dtypes = {g.FLOAT: np.float32, g.UNSIGNED_INT: np.uint32, g.UNSIGNED_SHORT: np.uint16}
-    sizes = {g.SCALAR: 1, g.VEC3: 3, g.VEC4: 4}
+    sizes = {g.SCALAR: 1, g.VEC2: 2, g.VEC3: 3, g.VEC4: 4}
 
     def read(i: int) -> NDArray:
         acc = gltf.accessors[i]
@@ -171,6 +199,18 @@ def read_glb(path: str | Path) -> dict[str, NDArray]:
         "faces": read(prim.indices).astype(np.int64).reshape(-1, 3),
         "names": np.array(gltf.meshes[0].extras.get("targetNames", []), np.str_),
     }
+    if prim.attributes.TEXCOORD_0 is not None:
+        out["texcoords"] = read(prim.attributes.TEXCOORD_0).astype(np.float64)
+    if prim.material is not None:
+        pbr = gltf.materials[prim.material].pbrMetallicRoughness
+        out["material"] = {"base_colour": list(pbr.baseColorFactor), "metallic": pbr.metallicFactor,
+                           "roughness": pbr.roughnessFactor, "textured": pbr.baseColorTexture is not None}
+        if pbr.baseColorTexture is not None:
+            import cv2
+
+            view = gltf.bufferViews[gltf.images[gltf.textures[pbr.baseColorTexture.index].source].bufferView]
+            png = np.frombuffer(blob, np.uint8, view.byteLength, view.byteOffset or 0)
+            out["texture"] = cv2.cvtColor(cv2.imdecode(png, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     deltas = [read(tg["POSITION"]).astype(np.float64) / CM_TO_M for tg in (prim.targets or [])]
     out["deltas"] = np.stack(deltas) if deltas else np.zeros((0, len(out["neutral"]), 3))
     for anim in gltf.animations[:1]:

@@ -4,7 +4,10 @@
 ``Mesh`` (the neutral, cm -> metres via ``metersPerUnit = 0.01``, Y up) bound to it, one
 ``UsdSkel.BlendShape`` per shape (offsets = the effective deltas), and ``Anim``, a SkelAnimation
 with time-sampled ``blendShapeWeights`` (gaps held, in [0, 1]) and the head's rotation and
-translation. Time codes are frames at ``timeCodesPerSecond`` = the session's rate.
+translation. Time codes are frames at ``timeCodesPerSecond`` = the session's rate. The mesh is bound
+to ``/Face/Looks/skin``, a UsdPreviewSurface with the same non-metallic skin as the GLB
+(facemorph.export.material); a texture is written beside the file as ``<name>_texture.png`` and read
+through a UsdUVTexture on the mesh's ``st`` primvar.
 """
 
 from __future__ import annotations
@@ -13,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_write
 from .animation import pose_tracks, weight_track
+from .material import Material, skin_material
 
 
 def _token(name: str) -> str:
@@ -21,7 +26,7 @@ def _token(name: str) -> str:
     return safe if safe and not safe[0].isdigit() else f"s_{safe}"
 
 
-def write_usd(path: str | Path, session, fps: float | None = None) -> Path:
+def write_usd(path: str | Path, session, fps: float | None = None, material: Material | None = None) -> Path:
     """Write ``.usda`` or ``.usd`` (written to a temp file, then renamed)."""
     import os
     import tempfile
@@ -29,6 +34,7 @@ def write_usd(path: str | Path, session, fps: float | None = None) -> Path:
     from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
     model = session.model
+    material = material or skin_material()
     path = Path(path)
     if fps is None:
         dt = np.diff(session.timestamps)
@@ -79,7 +85,43 @@ def write_usd(path: str | Path, session, fps: float | None = None) -> Path:
         r_attr.Set(Vt.QuatfArray([Gf.Quatf(float(w), float(x), float(y), float(z))]), i)
         t_attr.Set(Vt.Vec3fArray([Gf.Vec3f(*(float(v) for v in trans[i]))]), i)
     UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+    _bind_material(stage, mesh, material, path)
     stage.GetRootLayer().Save()
     del stage
     os.replace(tmp, path)
     return path
+
+
+def _bind_material(stage, mesh, material: Material, path: Path) -> None:
+    """``/Face/Looks/<name>``: a UsdPreviewSurface (and its texture, written beside ``path``) bound to
+    ``mesh``."""
+    import cv2
+    from pxr import Sdf, UsdGeom, UsdShade, Vt
+
+    look = UsdShade.Material.Define(stage, f"/Face/Looks/{_token(material.name)}")
+    shader = UsdShade.Shader.Define(stage, f"{look.GetPath()}/surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(float(material.metallic))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(material.roughness))
+    colour = shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+    colour.Set(tuple(float(c) for c in material.base_colour))
+    look.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    if material.texture is not None:
+        image = path.with_name(f"{path.stem}_texture.png")
+        with atomic_write(image) as fh:
+            fh.write(cv2.imencode(".png", cv2.cvtColor(material.texture, cv2.COLOR_RGB2BGR))[1].tobytes())
+        st = UsdGeom.PrimvarsAPI(mesh.GetPrim()).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                              UsdGeom.Tokens.vertex)
+        uv = np.asarray(material.texcoords, np.float32).copy()
+        uv[:, 1] = 1.0 - uv[:, 1]  # USD's st has its origin at the image's bottom-left
+        st.Set(Vt.Vec2fArray.FromNumpy(uv))
+        reader = UsdShade.Shader.Define(stage, f"{look.GetPath()}/st")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+        tex = UsdShade.Shader.Define(stage, f"{look.GetPath()}/texture")
+        tex.CreateIdAttr("UsdUVTexture")
+        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(image.name)
+        tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
+        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+        colour.ConnectToSource(tex.ConnectableAPI(), "rgb")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(look)

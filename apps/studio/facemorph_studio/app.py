@@ -269,8 +269,10 @@ class StudioWindow:
         self.right.frame = gui.Rect(r.x + w - RIGHT_W, r.y, RIGHT_W, main_h)
         cx, cw = r.x + LEFT_W, w - LEFT_W - RIGHT_W
         self.view_labels.frame = gui.Rect(cx + 8, r.y + 4, cw - BAR_W - 16, 24)
-        self.scene.frame = gui.Rect(cx, r.y + 28, cw, main_h - 28 - 30)
-        self._aspect = cw / max(main_h - 58, 1)
+        # the colour bar sits beside the 3D view, not over it (a mesh must never hide behind it)
+        view_w = cw - BAR_W - 8
+        self.scene.frame = gui.Rect(cx, r.y + 28, view_w, main_h - 28 - 30)
+        self._aspect = view_w / max(main_h - 58, 1)
         self._setup_camera(self._aspect, getattr(self, "_framed", (0, False))[1])
         self.bar.frame = gui.Rect(cx + cw - BAR_W - 4, r.y + 40, BAR_W, BAR_H)
         self.readout.frame = gui.Rect(cx + 8, r.y + main_h - 28, cw - 16, 26)
