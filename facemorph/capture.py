@@ -125,14 +125,34 @@ class CaptureSettings:
                                   groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior)
 
     def __post_init__(self) -> None:
+        """Every value is checked here, before any model loads (messages name the field)."""
         if self.rig not in RIGS:
             raise ValueError(f"rig: expected one of {RIGS}, got {self.rig!r}")
         from .blendshapes.adapt import TRANSFERS
+        from .landmarks.tracker import ORIENTATIONS
 
         if self.rig_transfer not in TRANSFERS:
             raise ValueError(f"rig_transfer: expected one of {TRANSFERS}, got {self.rig_transfer!r}")
         if not self.score_prior >= 0:
             raise ValueError(f"score_prior: expected >= 0, got {self.score_prior}")
+        if self.orientation not in ORIENTATIONS:
+            raise ValueError(f"orientation: expected one of {ORIENTATIONS}, got {self.orientation!r}")
+        if self.rotate not in (0, 90, 180, 270):
+            raise ValueError(f"rotate: expected 0, 90, 180 or 270 degrees, got {self.rotate}")
+        for name, low, high, unit in (("fov_deg", 1.0, 179.0, "degrees"), ("min_cutoff", 0.0, None, "Hz"),
+                                      ("beta", 0.0, None, ""), ("autosave_s", 0.0, None, "s"),
+                                      ("neutral_seconds", 0.0, None, "s")):
+            value = getattr(self, name)
+            ok = value > low if name not in ("beta",) else value >= low
+            if not (np.isfinite(value) and ok and (high is None or value <= high)):
+                span = f"in ({low:g}, {high:g}]" if high is not None else (f">= {low:g}" if name == "beta" else
+                                                                          f"> {low:g}")
+                raise ValueError(f"{name}: expected {span} {unit}".rstrip() + f", got {value}")
+        if self.threads < 1:
+            raise ValueError(f"threads: expected >= 1, got {self.threads}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames: expected >= 1, got {self.max_frames}")
+        self.generation()  # the generation settings validate themselves
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -12,26 +12,30 @@ from typing import IO, Any
 import numpy as np
 
 
-@contextlib.contextmanager
-def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
-    """Write ``path`` through a temporary file in the same folder, then rename it into place.
+def _plain_mode() -> int:
+    """The mode a plain ``open(path, "w")`` gives a new file: 0666 less the umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
-    A failure (full disk, read-only folder, an exception in the block) leaves any old file intact.
-    """
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
+    """A temporary path in ``path``'s folder for a writer that opens files itself (USD, a video
+    encoder), renamed into place when the block ends, with the mode a plain write would have given
+    (a temporary file is made private, 0600). ``suffix``: the temporary's (writers that pick the
+    format from it), default ``path``'s. A failure leaves any old file intact."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix if suffix is None else suffix,
+                                   dir=folder)
     except OSError as exc:
         raise OSError(f"cannot write {path}: {exc.strerror}") from None
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
+    os.close(fd)
     try:
-        with os.fdopen(fd, mode) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
+        yield Path(tmp)
+        os.chmod(tmp, _plain_mode())
         os.replace(tmp, path)
     except OSError as exc:
         with contextlib.suppress(FileNotFoundError):
@@ -42,6 +46,19 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[Any]]:
+    """Write ``path`` through a temporary file in the same folder, then rename it into place, with
+    the mode a plain write would have given.
+
+    A failure (full disk, read-only folder, an exception in the block) leaves any old file intact.
+    """
+    with atomic_path(path, ".tmp") as tmp, open(tmp, mode) as fh:
+        yield fh
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed: bool = True) -> Path:
@@ -58,6 +75,8 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     Raises ``ValueError`` naming the file when it is missing, truncated, not an npz, or holds objects.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder; expected an .npz file (a session or a model)")
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
     try:

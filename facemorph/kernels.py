@@ -14,3 +14,8 @@ def warm_up() -> None:
     bpp_warm_up()
     pts = np.random.default_rng(0).normal(size=(8, 3))
     robust_similarity_one(pts, pts * 2.0 + 1.0, np.ones(8), 0.5, 2, 1e-3)
+    from .render import _compiled_fill
+
+    img, zbuf = np.zeros((4, 4, 3)), np.full((4, 4), np.inf)
+    _compiled_fill()(np.array([[0.0, 0.0], [0.0, 3.0], [3.0, 0.0]]), np.ones(3), np.array([[0, 1, 2]], np.int64),
+                     np.ones((3, 3)), img, zbuf)

@@ -150,7 +150,8 @@ def project_points(points: NDArray[np.floating], size: tuple[int, int], eye: NDA
 def rasterize(vertices: NDArray[np.float64], faces: NDArray[np.int64], colours: NDArray[np.float64],
               size: tuple[int, int], eye: NDArray[np.float64], centre: NDArray[np.float64],
               fov_deg: float = CAMERA_FOV_DEG, background: tuple[float, ...] = BACKGROUND) -> NDArray[np.uint8]:
-    """Z-buffered, Gouraud-shaded render (h, w, 3) RGB uint8 of a coloured mesh; back faces culled."""
+    """Z-buffered, Gouraud-shaded render (h, w, 3) RGB uint8 of a coloured mesh; back faces culled.
+    The triangle loop is compiled (:func:`_fill_triangles`)."""
     import cv2
 
     w, h = size[0] * SUPERSAMPLE, size[1] * SUPERSAMPLE
@@ -158,38 +159,61 @@ def rasterize(vertices: NDArray[np.float64], faces: NDArray[np.int64], colours: 
     px, depth = project_points(vertices, (w, h), eye, centre, fov_deg)
     normals = vertex_normals(vertices, faces) @ rot.T
     light = np.clip(normals[:, 2], 0.0, 1.0)  # headlight along the view direction
-    shade = colours * (AMBIENT + DIFFUSE * light)[:, None]
+    shade = np.ascontiguousarray(colours * (AMBIENT + DIFFUSE * light)[:, None], np.float64)
     img = np.empty((h, w, 3))
     img[:] = background[:3]
     zbuf = np.full((h, w), np.inf)
-    tri = px[faces]
-    area = (tri[:, 1, 0] - tri[:, 0, 0]) * (tri[:, 2, 1] - tri[:, 0, 1]) - (tri[:, 2, 0] - tri[:, 0, 0]) * (
-        tri[:, 1, 1] - tri[:, 0, 1])
-    # image y points down, so a counter-clockwise (front-facing) triangle has negative area here
-    for t in np.flatnonzero((area < -1e-9) & (depth[faces].min(axis=1) > 0)):
-        p = tri[t]
-        x0, x1 = int(max(np.floor(p[:, 0].min()), 0)), int(min(np.ceil(p[:, 0].max()), w - 1))
-        y0, y1 = int(max(np.floor(p[:, 1].min()), 0)), int(min(np.ceil(p[:, 1].max()), h - 1))
-        if x0 > x1 or y0 > y1:
-            continue
-        ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
-        qx, qy = xs + 0.5, ys + 0.5
-        a = area[t]
-        b0 = ((p[1, 0] - qx) * (p[2, 1] - qy) - (p[2, 0] - qx) * (p[1, 1] - qy)) / a
-        b1 = ((p[2, 0] - qx) * (p[0, 1] - qy) - (p[0, 0] - qx) * (p[2, 1] - qy)) / a
-        b2 = 1.0 - b0 - b1
-        inside = (b0 >= 0) & (b1 >= 0) & (b2 >= 0)
-        if not inside.any():
-            continue
-        idx = faces[t]
-        z = b0 * depth[idx[0]] + b1 * depth[idx[1]] + b2 * depth[idx[2]]
-        sub = zbuf[y0 : y1 + 1, x0 : x1 + 1]
-        win = inside & (z < sub)
-        sub[win] = z[win]
-        col = b0[..., None] * shade[idx[0]] + b1[..., None] * shade[idx[1]] + b2[..., None] * shade[idx[2]]
-        img[y0 : y1 + 1, x0 : x1 + 1][win] = col[win]
+    _fill_triangles(np.ascontiguousarray(px), np.ascontiguousarray(depth), np.ascontiguousarray(faces, np.int64),
+                    shade, img, zbuf)
     out = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
     return cv2.resize(out, size, interpolation=cv2.INTER_AREA)
+
+
+def _triangle_kernel():
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def fill(px, depth, faces, shade, img, zbuf):  # pragma: no cover - compiled
+        h, w = zbuf.shape
+        for t in range(faces.shape[0]):
+            i0, i1, i2 = faces[t, 0], faces[t, 1], faces[t, 2]
+            if depth[i0] <= 0 or depth[i1] <= 0 or depth[i2] <= 0:
+                continue
+            x0, y0, x1, y1, x2, y2 = px[i0, 0], px[i0, 1], px[i1, 0], px[i1, 1], px[i2, 0], px[i2, 1]
+            area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+            # image y points down, so a counter-clockwise (front-facing) triangle has negative area here
+            if area >= -1e-9:
+                continue
+            lo_x = max(int(np.floor(min(x0, x1, x2))), 0)
+            hi_x = min(int(np.ceil(max(x0, x1, x2))), w - 1)
+            lo_y = max(int(np.floor(min(y0, y1, y2))), 0)
+            hi_y = min(int(np.ceil(max(y0, y1, y2))), h - 1)
+            for y in range(lo_y, hi_y + 1):
+                qy = y + 0.5
+                for x in range(lo_x, hi_x + 1):
+                    qx = x + 0.5
+                    b0 = ((x1 - qx) * (y2 - qy) - (x2 - qx) * (y1 - qy)) / area
+                    b1 = ((x2 - qx) * (y0 - qy) - (x0 - qx) * (y2 - qy)) / area
+                    b2 = 1.0 - b0 - b1
+                    if b0 < 0 or b1 < 0 or b2 < 0:
+                        continue
+                    z = b0 * depth[i0] + b1 * depth[i1] + b2 * depth[i2]
+                    if z < zbuf[y, x]:
+                        zbuf[y, x] = z
+                        for c in range(3):
+                            img[y, x, c] = b0 * shade[i0, c] + b1 * shade[i1, c] + b2 * shade[i2, c]
+
+    return fill
+
+
+@functools.cache
+def _compiled_fill():
+    return _triangle_kernel()
+
+
+def _fill_triangles(px, depth, faces, shade, img, zbuf) -> None:
+    """Fill the front-facing triangles into ``img``/``zbuf`` in place (compiled; numba's disk cache)."""
+    _compiled_fill()(px, depth, faces, shade, img, zbuf)
 
 
 class MeshRenderer:
@@ -350,6 +374,13 @@ def frame_error_image(session, i: int, renderer: MeshRenderer, scale_mm: float |
     return error_image(renderer, session.metric[i], session.model.faces, err, title, scale, threshold, colour_map)
 
 
+def _label(img: NDArray[np.uint8], text: str) -> None:
+    """A frame's label (its index and time) in the top-left corner, in place."""
+    import cv2
+
+    cv2.putText(img, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+
+
 def render_session(session, output, view: str = "error", frames: slice | None = None,
                    size: tuple[int, int] = DEFAULT_SIZE, backend: str | None = None, target=None,
                    scale_mm: float | None = None, colour_map: str = COLOUR_MAPS[0]) -> list:
@@ -401,14 +432,18 @@ def render_session(session, output, view: str = "error", frames: slice | None = 
         for i in idx:
             weights = np.nan_to_num(session.weights[i].astype(np.float64))
             recon = model.evaluate(weights)
+            t = float(session.timestamps[i] - session.timestamps[0])
             if name_map is not None:
                 tv = target.evaluate(np.clip(name_map @ weights, 0.0, 1.0))
                 # frame the target by its height (the default camera frames an 18 cm face)
                 img = renderer.render(tv, target.faces, eye=(0.0, 0.0, CAMERA_DISTANCE_CM * np.ptp(tv[:, 1]) / 18.0))
+                _label(img, f"frame {i}  {t:.2f} s")
             elif view == "error":
-                img = frame_error_image(session, int(i), renderer, scale_mm, colour_map)
+                img = frame_error_image(session, int(i), renderer, scale_mm, colour_map,
+                                        title=f"frame {i}  {t:.2f} s: RMS {session.rms_mm[i]:.2f} mm")
             else:
                 img = renderer.render(recon, model.faces)
+                _label(img, f"frame {i}  {t:.2f} s")
             if video:
                 if writer is None:
                     fps = 1.0 / np.median(np.diff(session.timestamps)) if session.n_frames > 1 else 30.0

@@ -122,6 +122,19 @@ class Session:
     def n_frames(self) -> int:
         return len(self.timestamps)
 
+    def calibration_only(self) -> Session:
+        """This session without its frames: the model and what the capture calibrated (eyeball
+        centres, the gaze and MediaPipe's readings at rest, the mouth's texture) and its settings;
+        the start of a capture that fits new frames with this model (``facemorph fit``)."""
+        from dataclasses import replace
+
+        k, g = self.model.n_shapes, len(self.model.group_weights)
+        return replace(self, timestamps=np.zeros(0), found=np.zeros(0, bool), weights=np.zeros((0, k), np.float32),
+                       pose=np.zeros((0, 4, 4)), rms_mm=np.zeros(0), max_mm=np.zeros(0), sse_cm2=np.zeros(0),
+                       group_rms_mm=np.zeros((0, g)), added_at=np.zeros(0, np.int64),
+                       neutral_frames=np.zeros(0, np.int64), landmarks=None, metric=None, signal_mm=None, arkit=None,
+                       tongue_out=None, gaze=None)
+
     @property
     def retargeted(self) -> bool:
         """The session drives another rig (``facemorph retarget``): its model is the target's."""
@@ -248,9 +261,11 @@ class Session:
                 f"p95 {s['rms_mm_p95']} mm",
             ]
         else:
+            frozen = self.settings.get("generate") is False and str(self.settings.get("neutral", "")).endswith(".npz")
             lines += [
                 f"model: {self.shapes_line()} on {self.model.n_vertices} vertices, "
-                f"groups {', '.join(self.model.group_names)}",
+                f"groups {', '.join(self.model.group_names)}"
+                + (f"; frozen: the model of {self.settings['neutral']}" if frozen else ""),
                 f"fit RMS: median {s['rms_mm_median']} mm, p95 {s['rms_mm_p95']} mm",
                 f"shapes added at frames: {', '.join(str(int(i)) for i in self.added_at[:20])}"
                 + (" ..." if len(self.added_at) > 20 else "") if len(self.added_at) else "no shape added",

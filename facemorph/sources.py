@@ -39,6 +39,10 @@ class Frame:
     index: int
 
 
+#: The photos shipped in dependencies that ``sample:NAME`` opens.
+SAMPLES = ("astronaut", "grace_hopper")
+
+
 def sample_image(name: str) -> NDArray[np.uint8]:
     """A real face photo that ships inside a dependency, as RGB uint8.
 
@@ -58,7 +62,7 @@ def sample_image(name: str) -> NDArray[np.uint8]:
 
         path = matplotlib.cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)
         return cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    raise ValueError(f"sample: expected 'astronaut' or 'grace_hopper', got {name!r}")
+    raise ValueError(f"sample: expected one of {', '.join(SAMPLES)}, got {name!r}")
 
 
 def to_rgb8(image: NDArray, bgr: bool = True) -> NDArray[np.uint8]:

@@ -260,7 +260,12 @@ def test_cli_capture_info_fit_render(demo_clip, tmp_path, capsys):
     refit = tmp_path / "refit.npz"
     assert main(["fit", str(out), str(path), "-o", str(refit), "--max-frames", "60", "--json"]) == 0
     fitted = Session.load(refit)
-    assert fitted.n_frames == 60 and fitted.model.n_shapes == Session.load(out).model.n_shapes
+    captured = Session.load(out)
+    assert fitted.n_frames == 60 and fitted.model.n_shapes == captured.model.n_shapes
+    # the frozen model reads the same frames as its own take did (its eyes and MediaPipe's rest kept)
+    assert np.nanmedian(fitted.rms_mm) < 1.5 * np.nanmedian(captured.rms_mm[:60])
+    assert main(["info", str(refit)]) == 0 and f"frozen: the model of {out}" in capsys.readouterr().out
+    assert main(["fit", str(out), str(path), "-o", str(refit), "--threshold", "5"]) == 2  # not a fit's flag
     assert main(["render", str(out), "-o", str(tmp_path / "r"), "--frames", "100:103"]) == 0
     assert len(list((tmp_path / "r").glob("*.png"))) == 3
     assert main(["render", str(out), "-o", str(tmp_path / "bad"), "--size", "big"]) == 2

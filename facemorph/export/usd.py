@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_write
+from ..files import atomic_path, atomic_write
 from .animation import pose_tracks, weight_track
 from .material import Material, skin_material
 
@@ -27,20 +27,21 @@ def _token(name: str) -> str:
 
 
 def write_usd(path: str | Path, session, fps: float | None = None, material: Material | None = None) -> Path:
-    """Write ``.usda`` or ``.usd`` (written to a temp file, then renamed)."""
-    import os
-    import tempfile
-
-    from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
-
-    model = session.model
+    """Write ``.usda`` or ``.usd`` (written to a temp file, then renamed, with a plain file's mode)."""
     material = material or skin_material()
     path = Path(path)
     if fps is None:
         dt = np.diff(session.timestamps)
         fps = float(1.0 / np.median(dt)) if len(dt) else 30.0
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
+    with atomic_path(path) as tmp:
+        _write_stage(str(tmp), session, fps, material, path)
+    return path
+
+
+def _write_stage(tmp: str, session, fps: float, material: Material, path: Path) -> None:
+    from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
+
+    model = session.model
     stage = Usd.Stage.CreateNew(tmp)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 0.01)  # facemorph works in cm
@@ -88,8 +89,6 @@ def write_usd(path: str | Path, session, fps: float | None = None, material: Mat
     _bind_material(stage, mesh, material, path)
     stage.GetRootLayer().Save()
     del stage
-    os.replace(tmp, path)
-    return path
 
 
 def _bind_material(stage, mesh, material: Material, path: Path) -> None:

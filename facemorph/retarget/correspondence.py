@@ -238,7 +238,7 @@ def register_face(source_vertices: NDArray[np.float64], source_faces: NDArray[np
         nn_full[landmarks[0]] = landmarks[1]  # landmark vertices keep exactly the given target vertex
         dist = np.linalg.norm(tv[nn_full] - x, axis=1)
         return Registration(nn_full, x, dist, float(s))
-    log.info("registration: scale %.4g, median distance to target %.3g, 95%% %.3g target units", s,
+    log.debug("registration: scale %.4g, median distance to target %.3g, 95%% %.3g target units", s,
              float(np.median(dist)), float(np.quantile(dist, 0.95)))
     return Registration(used[nn], x, dist, float(s))
 

@@ -105,11 +105,18 @@ def match_by_geometry(source_points: ArrayLike, source_deltas: ArrayLike, source
         err[j] = np.linalg.norm(t_mat @ a[:, j] - moved[j]) / norm if norm > 0 else 0.0
     log.info("match: %d source shapes onto %d target shapes; fit error median %.1f%%, worst %.1f%%",
              len(d), len(td), 100 * np.median(err) if len(err) else 0.0, 100 * err.max() if len(err) else 0.0)
+    if len(err) and np.median(err) > POOR_FIT:
+        log.warning("match: the target's shapes express the source's poorly (fit error median %.0f%% > %.0f%%): the "
+                    "retargeted motion will be weak or mixed; check the correspondences (--landmarks68, "
+                    "--correspondences), give paired examples (--examples), or match by name when both rigs are "
+                    "ARKit-named", 100 * np.median(err), 100 * POOR_FIT)
     return ConversionMap(source_names, target_names, a, err,
                          comment=f"solved from geometry at {len(idx)} correspondences "
                                  f"(ridge {ridge}, sparsity {sparsity})")
 
 
+#: A geometric match whose median relative fit error passes this is reported as poor (a warning).
+POOR_FIT = 0.5
 #: Fewer shared names than this and two rigs are not taken to share a naming (ARKit has 52).
 MIN_SHARED_NAMES = 10
 

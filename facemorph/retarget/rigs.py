@@ -123,6 +123,7 @@ def correspondences(source: BlendshapeModel, target_vertices: NDArray[np.float64
                     pairs: str | Path | None = None, landmarks68: str | Path | None = None,
                     ) -> tuple[NDArray[np.int64], NDArray[np.int64], dict[str, Any]]:
     """(source_index, target_index, info) from a pairs CSV, a landmarks-68 JSON, or automatic registration.
+    The target is in cm (as :func:`load_rig` and :func:`load_mesh_cm` give it): distances are cm.
 
     ``landmarks68`` needs a source in the 468-vertex face topology; it guides a registration that
     gives all 468 pairs. With neither, the registration runs unguided (the target facing +z, +y up).
@@ -138,7 +139,10 @@ def correspondences(source: BlendshapeModel, target_vertices: NDArray[np.float64
         guide = (ibug68_indices(), load_landmarks68(landmarks68, len(target_vertices)))
     reg = register_face(source.neutral, source.faces, target_vertices, target_faces, guide)
     info = {"method": "landmarks68" if guide else "auto", "pairs": source.n_vertices,
-            "median_distance": float(np.median(reg.distance)), "p95_distance": float(np.quantile(reg.distance, 0.95))}
+            "median_distance_cm": round(float(np.median(reg.distance)), 4),
+            "p95_distance_cm": round(float(np.quantile(reg.distance, 0.95)), 4)}
+    log.info("registration (%s): the source face lies %.2f cm from the target's surface at the median vertex, "
+             "%.2f cm at the 95th percentile", info["method"], info["median_distance_cm"], info["p95_distance_cm"])
     return np.arange(source.n_vertices), reg.target_index, info
 
 

@@ -1,0 +1,157 @@
+"""The command line as a careful new user finds it: each defect found that way, and the polish."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import stat
+
+import numpy as np
+import pytest
+
+from facemorph.blendshapes import BlendshapeModel
+from facemorph.canonical import load_canonical_face
+from facemorph.cli import build_parser, main
+from facemorph.session import Session
+from facemorph.synthetic import expression_fields
+
+
+def _session(frames: int = 30) -> Session:
+    face = load_canonical_face()
+    fields = expression_fields()
+    names = ["jaw_open", "smile_left", "brow_raise"]
+    model = BlendshapeModel(face.vertices, face.faces, np.ones((1, 468)), ["face"],
+                            np.stack([fields[n] for n in names]), names, np.zeros(3, np.int64))
+    t = np.arange(frames) / 30.0
+    w = (0.5 + 0.5 * np.sin(t[:, None] * [3.0, 5.0, 7.0])).astype(np.float32)
+    pose = np.tile(np.eye(4), (frames, 1, 1))
+    pose[:, 2, 3] = -50.0
+    rms = np.full(frames, 0.2)
+    return Session(model, t, np.ones(frames, bool), w, pose, rms, rms, rms, np.zeros((frames, 1)),
+                   added_at=np.array([3, 7]), metric=model.evaluate(w.astype(np.float64)).astype(np.float32),
+                   settings={"threshold_mm": 1.0, "policy": "default"}, provenance={"input": "take.mp4"},
+                   image_size=(640, 480))
+
+
+def test_a_png_output_is_the_shapes_sheet_and_never_a_folder(tmp_path, capsys):
+    path = _session().save(tmp_path / "s.npz")
+    assert main(["render", str(path), "-o", str(tmp_path / "sheet.png")]) == 0
+    assert (tmp_path / "sheet.png").is_file()
+    assert main(["render", str(path), "-o", str(tmp_path / "frames.png"), "--view", "model"]) == 2
+    assert not (tmp_path / "frames.png").exists()
+    assert "--view model writes frames" in capsys.readouterr().err
+    bare = Session.load(path)
+    bare.metric = None
+    bare.save(tmp_path / "bare.npz")
+    assert main(["render", str(tmp_path / "bare.npz"), "-o", str(tmp_path / "err.mp4")]) == 2
+    assert "capture with --keep-landmarks, or render --view model or -o shapes.png" in capsys.readouterr().err
+
+
+def test_usd_and_every_output_have_a_plain_files_mode(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = _session().save(tmp_path / "s.npz")
+        for name in ("take.usda", "take.glb", "take.csv"):
+            assert main(["export", str(path), "-o", str(tmp_path / name)]) == 0
+            assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644
+    finally:
+        os.umask(old)
+
+
+def test_missing_output_folders_are_made_by_every_verb(tmp_path):
+    path = _session().save(tmp_path / "s.npz")
+    assert main(["export", str(path), "-o", str(tmp_path / "a" / "b" / "take.glb")]) == 0
+    assert main(["render", str(path), "-o", str(tmp_path / "c" / "d" / "sheet.png")]) == 0
+    assert main(["export", str(path), "-o", str(tmp_path / "e" / "objs"), "--format", "obj"]) == 0
+    assert (tmp_path / "a" / "b" / "take.glb").is_file() and (tmp_path / "e" / "objs" / "neutral.obj").is_file()
+    (tmp_path / "file").write_text("x")
+    assert main(["export", str(path), "-o", str(tmp_path / "file" / "take.glb")]) == 2  # a file in the way
+
+
+def test_a_folder_given_for_a_session_says_what_it_is(tmp_path, capsys):
+    assert main(["info", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "is a folder; expected an .npz file" in err and len(err.splitlines()) == 1
+
+
+def test_a_retargeted_session_shows_what_made_it(tmp_path, capsys):
+    from facemorph.retarget.mapping import ConversionMap
+    from facemorph.retarget.rigs import retarget_session
+
+    s = _session()
+    out = retarget_session(s, ConversionMap(s.model.names, s.model.names, np.eye(3)), s.model,
+                           {"solved": "names"})
+    assert main(["info", str(out.save(tmp_path / "r.npz"))]) == 0
+    text = capsys.readouterr().out
+    assert "retargeted onto a 3-shape rig" in text and "by names" in text
+    assert "shapes added at frames" not in text and "threshold" not in text  # the source's history is not its
+
+
+def test_a_poor_geometric_match_warns(caplog):
+    from facemorph.retarget.matching import match_by_geometry
+
+    face = load_canonical_face()
+    fields = expression_fields()
+    src = np.stack([fields["jaw_open"], fields["brow_raise"]])
+    tgt = np.stack([fields["smile_left"]])  # nothing like the source's shapes
+    with caplog.at_level(logging.WARNING):
+        match_by_geometry(face.vertices, src, ["jaw", "brow"], face.vertices, tgt, ["smile"], np.arange(468))
+    assert any("express the source's poorly" in r.message for r in caplog.records)
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--threshold", "-1"], "--threshold: expected > 0 mm, got -1.0"),
+    (["--max-shapes", "0"], "--max-shapes: expected >= 1"),
+    (["--fov", "0"], "--fov: expected in (1, 179] degrees"),
+    (["--filter-min-cutoff", "0"], "--filter-min-cutoff: expected > 0 Hz"),
+    (["--score-prior", "-2"], "--score-prior: expected >= 0"),
+])
+def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, capsys, args, flag):
+    import time
+
+    start = time.perf_counter()
+    assert main(["capture", "sample:astronaut", "-o", str(tmp_path / "x.npz"), *args]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.npz").exists() and time.perf_counter() - start < 60
+
+
+def test_fit_takes_only_the_flags_it_uses(tmp_path, capsys):
+    path = _session().save(tmp_path / "s.npz")
+    for flag in (["--threshold", "5"], ["--max-shapes", "3"], ["--rig", "none"], ["--policy", "paper"]):
+        assert main(["fit", str(path), "sample:astronaut", "-o", str(tmp_path / "f.npz"), *flag]) == 2
+        assert "unrecognized arguments" in capsys.readouterr().err
+
+
+def test_every_flag_shows_its_default_and_every_verb_its_purpose():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "verb")
+    for name, verb in sub.choices.items():
+        text = verb.format_help()
+        text = text[text.index("options:"):]  # the flags' own lines, not the usage
+        assert verb.description, name
+        for action in verb._actions:
+            if action.option_strings and action.default not in (None, False) and action.dest != "help":
+                option = max(action.option_strings, key=len)
+                block = text[text.index(option):]
+                block = block[: (re.search(r"\n  -", block[2:]) or re.search(r"$", block)).start() + 2]
+                assert "default" in block, (name, option, block)
+    export = sub.choices["export"].format_help()
+    assert all(f in export for f in (".usd", ".gltf", "livelink", "obj"))
+    assert "sample:grace_hopper" in sub.choices["capture"].format_help()
+
+
+def test_resume_of_a_finished_take_says_nothing_is_left(tmp_path, caplog):
+    from facemorph.preview import VideoWriter
+
+    clip = tmp_path / "c.mp4"
+    with VideoWriter(clip, 30.0, (64, 48)) as writer:
+        for _ in range(30):
+            writer.write(np.zeros((48, 64, 3), np.uint8))
+    path = _session(30).save(tmp_path / "s.npz")
+    before = path.read_bytes()
+    with caplog.at_level(logging.INFO):
+        assert main(["capture", str(clip), "-o", str(path), "--resume"]) == 0
+    assert any("nothing left to do" in r.message for r in caplog.records) and path.read_bytes() == before
