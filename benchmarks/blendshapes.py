@@ -28,35 +28,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import shared_data, table, write_results
 from benchmarks.ict import canonical_correspondences, load_ict
 from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
-from facemorph.blendshapes.regularise import LIP_CONTACT_CM, inner_lip_pairs
 from facemorph.canonical import load_canonical_face
+from facemorph.metrics import lip_gap_error_mm, pca_reconstruction, rms_mm
 from facemorph.synthetic import sparse_trajectories
 
 NOISE_CM = 0.05
-
-
-def rms_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return 10 * np.sqrt(((a - b) ** 2).sum(axis=2).mean(axis=1))
-
-
-def lip_gap_error_mm(recon: np.ndarray, truth: np.ndarray, neutral: np.ndarray) -> tuple[float, int]:
-    """Mean |gap_recon - gap_true| (mm) over inner-lip pairs, on frames whose true lips are closed."""
-    p = inner_lip_pairs()
-    gap_t = np.linalg.norm(truth[:, p[:, 0]] - truth[:, p[:, 1]], axis=2)
-    gap_r = np.linalg.norm(recon[:, p[:, 0]] - recon[:, p[:, 1]], axis=2)
-    rest = np.linalg.norm(neutral[p[:, 0]] - neutral[p[:, 1]], axis=1)
-    closed = (gap_t <= rest + LIP_CONTACT_CM).all(axis=1)
-    if not closed.any():
-        return float("nan"), 0
-    return float(10 * np.abs(gap_r - gap_t)[closed].mean()), int(closed.sum())
-
-
-def pca_bound(train: np.ndarray, test: np.ndarray, neutral: np.ndarray, k: int) -> np.ndarray:
-    d = (train - neutral).reshape(len(train), -1)
-    _, _, vt = np.linalg.svd(d, full_matrices=False)
-    basis = vt[:k]
-    coef = (test - neutral).reshape(len(test), -1) @ basis.T
-    return neutral + (coef @ basis).reshape(test.shape)
 
 
 def main(argv=None) -> int:
@@ -99,7 +75,7 @@ def main(argv=None) -> int:
                      "online us/frame": round(1e6 * gen_s / split, 1)})
     neutral_est = models["default"][0].neutral
     for k in sorted({models[name][0].n_shapes for name in ("default", "default max 30", "paper sse=10")}):
-        recon = pca_bound(train, test, neutral_est, k)
+        recon = pca_reconstruction(train, test, neutral_est, k)
         e = rms_mm(recon, test_clean)
         gap, n_closed = lip_gap_error_mm(recon, test_clean, neutral_true)
         rows.append({"method": f"PCA bound k={k}", "shapes": k, "held-out RMS median mm": round(float(np.median(e)), 3),

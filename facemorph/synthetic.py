@@ -101,6 +101,15 @@ class SyntheticPerformance:
     faces: NDArray[np.int64]
     fps: float
 
+    def rig(self):
+        """The true rig: a BlendshapeModel with ``fields`` as its shapes (one vertex group, all ones),
+        so ``rig().evaluate(weights[t])`` is ``clean[t]``."""
+        from .blendshapes.model import BlendshapeModel
+
+        k = len(self.names)
+        return BlendshapeModel(self.neutral, self.faces, np.ones((1, len(self.neutral))), ["face"], self.fields,
+                               list(self.names), np.zeros(k, np.int64))
+
 
 def sparse_trajectories(t: int, k: int, rng: np.random.Generator, fps: float = 30.0,
                         max_active: int = 4, hold_s: tuple[float, float] = (0.5, 2.0),

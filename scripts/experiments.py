@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from facemorph.blendshapes import GenerationSettings, autogen, fit_sequence  # noqa: E402
-from facemorph.blendshapes.regularise import LIP_CONTACT_CM, inner_lip_pairs  # noqa: E402
 from facemorph.capture import CaptureSettings, capture  # noqa: E402
 from facemorph.demo import make_demo_clip, plot_error, write_clip  # noqa: E402
+from facemorph.metrics import lip_gap_error_mm, rms_mm  # noqa: E402
 from facemorph.render import MeshRenderer, error_image  # noqa: E402
 
 TOLERANCES = (2.0, 10.0, 50.0)
@@ -36,12 +36,7 @@ def lip_gap_error(model, metric: np.ndarray) -> tuple[float, int]:
     """Mean |reconstructed - observed| inner-lip gap (mm) over frames whose lips are closed."""
     fit = fit_sequence(model, metric)
     recon = model.evaluate(np.nan_to_num(fit.weights.astype(np.float64)))
-    p = inner_lip_pairs()
-    gap_o = np.linalg.norm(metric[:, p[:, 0]] - metric[:, p[:, 1]], axis=2)
-    gap_r = np.linalg.norm(recon[:, p[:, 0]] - recon[:, p[:, 1]], axis=2)
-    rest = np.linalg.norm(model.neutral[p[:, 0]] - model.neutral[p[:, 1]], axis=1)
-    closed = (gap_o <= rest + LIP_CONTACT_CM).all(axis=1)
-    return (float(10 * np.abs(gap_r - gap_o)[closed].mean()) if closed.any() else float("nan")), int(closed.sum())
+    return lip_gap_error_mm(recon, metric, model.neutral)
 
 
 def main(argv=None) -> int:
@@ -66,7 +61,7 @@ def main(argv=None) -> int:
     metric = session.metric[session.found].astype(np.float64)
     neutral = session.model.neutral
     faces = session.model.faces
-    dist = np.sqrt(((metric - neutral) ** 2).sum(axis=2).mean(axis=1))
+    dist = rms_mm(metric, np.broadcast_to(neutral, metric.shape)) / 10.0  # cm
     picks = {"most neutral": int(np.argmin(dist)), "most extreme": int(np.argmax(dist))}
 
     renderer = MeshRenderer((320, 260))

@@ -13,6 +13,7 @@ from facemorph.blendshapes.neutral import estimate_neutral
 from facemorph.blendshapes.regularise import LaplacianSmoother, apply_lip_contact, inner_lip_pairs
 from facemorph.blendshapes.solver import solve_box_qp
 from facemorph.canonical import load_canonical_face
+from facemorph.metrics import rms_mm
 from facemorph.synthetic import expression_fields, synthetic_performance
 
 #: Exact recovery of noise-free combinations: far below any mesh-metric tolerance (cm).
@@ -168,8 +169,7 @@ def test_laplacian_smoothing_strips_noise_keeps_signal(face):
     # the noise's roughness drops by an order of magnitude
     assert smoother.energy(out - smoother(signal)) < 0.35 * smoother.energy(noise)
     # and the expression survives: the error to the clean signal is below the noise it started with
-    err = np.sqrt(((out - signal) ** 2).sum(axis=1).mean())
-    assert err < 0.8 * np.sqrt((noise**2).sum(axis=1).mean())
+    assert rms_mm(out, signal) < 0.8 * rms_mm(signal + noise, signal)
     assert np.allclose(LaplacianSmoother(face.vertices, face.faces, lam=0)(signal), signal)
     with pytest.raises(ValueError, match="order"):
         LaplacianSmoother(face.vertices, face.faces, order=3)
@@ -219,7 +219,7 @@ def test_default_beats_paper_on_a_synthetic_performance():
         model, _ = autogen(tr, perf.faces, settings=settings)
         fit = fit_sequence(model, te)
         recon = model.evaluate(fit.weights.astype(np.float64))
-        return model.n_shapes, float(np.median(10 * np.sqrt(((recon - clean) ** 2).sum(axis=2).mean(axis=1))))
+        return model.n_shapes, float(np.median(rms_mm(recon, clean)))
 
     k_def, rms_def = held_out(GenerationSettings())
     k_pap, rms_pap = held_out(GenerationSettings(policy="paper", tolerance_sse=10.0))
@@ -238,9 +238,7 @@ def test_neutral_estimate_is_robust():
     perf = synthetic_performance(300, seed=7)
     neutral, used = estimate_neutral(perf.frames)
     single = perf.frames[0]
-    err = np.sqrt(((neutral - perf.neutral) ** 2).sum(axis=1).mean())
-    err_single = np.sqrt(((single - perf.neutral) ** 2).sum(axis=1).mean())
-    assert err < 0.5 * err_single and len(used) == 60
+    assert rms_mm(neutral, perf.neutral) < 0.5 * rms_mm(single, perf.neutral) and len(used) == 60
     with pytest.raises(ValueError, match="no finite frame"):
         estimate_neutral(np.full((3, 468, 3), np.nan))
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from facemorph.canonical import load_canonical_face, read_obj_fixed
+from facemorph.metrics import rms_mm
 from facemorph.procrustes import apply_similarity, weighted_similarity
 
 #: Bounds against MediaPipe's canonical face after a similarity alignment. The issue's targets are
@@ -128,6 +129,5 @@ def test_against_mediapipe_canonical(face, shared_data):
     assert ref.shape == (468, 3)
     s, r, t = weighted_similarity(face.vertices, ref, np.ones(468))
     aligned = apply_similarity(face.vertices, s, r, t)
-    rms_mm = 10 * np.sqrt(((aligned - ref) ** 2).sum(axis=1).mean())
-    assert rms_mm <= MEDIAPIPE_RMS_MM
+    assert rms_mm(aligned, ref) <= MEDIAPIPE_RMS_MM
     assert abs(s - 1) <= MEDIAPIPE_SCALE_TOL

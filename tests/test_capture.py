@@ -15,6 +15,7 @@ import pytest
 from facemorph.capture import CaptureSettings, capture
 from facemorph.cli import main
 from facemorph.demo import make_demo_clip, run_demo, write_clip
+from facemorph.metrics import pearson_r
 from facemorph.render import DEFAULT_ERROR_SCALE_MM, MeshRenderer, error_colours, error_image
 from facemorph.session import Session
 from facemorph.sources import Frame, FrameSource
@@ -39,11 +40,11 @@ def _best_correlations(truth: np.ndarray, weights: np.ndarray) -> tuple[np.ndarr
     w = np.nan_to_num(weights.astype(np.float64))
     single, multiple = [], []
     for j in range(truth.shape[1]):
-        c = [np.corrcoef(truth[:, j], w[:, k])[0, 1] if w[:, k].std() > 0 else 0.0 for k in range(w.shape[1])]
+        c = [np.nan_to_num(pearson_r(truth[:, j], w[:, k])) for k in range(w.shape[1])]
         single.append(max(c))
         x = np.c_[w, np.ones(len(w))]
         coef, *_ = np.linalg.lstsq(x, truth[:, j], rcond=None)
-        multiple.append(np.corrcoef(x @ coef, truth[:, j])[0, 1])
+        multiple.append(pearson_r(x @ coef, truth[:, j]))
     return np.array(single), np.array(multiple)
 
 
@@ -69,7 +70,7 @@ def test_demo_capture_finds_neutral_and_follows_the_fields(demo_clip, demo_sessi
     # correctives are created where the expressions are, not during the neutral start
     assert all(a >= 30 for a in session.added_at)
     for j, field in enumerate(clip.names):
-        best = max(np.corrcoef(clip.weights[:, j], session.weights[:, names.index(c)])[0, 1]
+        best = max(pearson_r(clip.weights[:, j], session.weights[:, names.index(c)])
                    for c in DEMO_CHANNELS[field])
         assert best >= NAMED_CHANNEL_R, (field, best)
     _, multiple = _best_correlations(clip.weights, session.weights)
@@ -324,7 +325,7 @@ def test_a_capture_speaks_arkit_everywhere(demo_clip, demo_session, tmp_path, ca
     values = np.array([[float(r[col[n]]) for n in ARKIT_52] for r in rows[1:]])
     assert values.shape == (session.n_frames, 52)
     for field, channel in (("jaw_open", "JawOpen"), ("blink", "EyeBlinkLeft"), ("blink", "EyeBlinkRight")):
-        r = np.corrcoef(clip.weights[:, clip.names.index(field)], values[:, ARKIT_52.index(channel)])[0, 1]
+        r = pearson_r(clip.weights[:, clip.names.index(field)], values[:, ARKIT_52.index(channel)])
         assert r >= NAMED_CHANNEL_R, (channel, r)
     assert np.allclose(values[:, ARKIT_52.index("TongueOut")], np.nan_to_num(session.tongue_out), atol=1e-5)
     # GLB: the morph targets carry the rig's names

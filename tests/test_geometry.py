@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from facemorph.canonical import load_canonical_face
 from facemorph.geometry import FaceGeometry, focal_from_fov, metric_landmarks
+from facemorph.metrics import rms_mm
 from facemorph.procrustes import apply_similarity, weighted_similarity
 
 #: The issue's bounds.
@@ -40,8 +41,7 @@ def test_projected_canonical_face_is_recovered():
     poses = [_random_pose(rng, geom) for _ in range(100)]
     lm = np.stack([geom.project(face.vertices, p) for p in poses])
     res = geom.solve_sequence(lm)  # vectorised over all 100 frames
-    rms_mm = 10 * np.sqrt(((res.metric - face.vertices) ** 2).sum(axis=2).mean(axis=1))
-    assert rms_mm.max() < RECOVERY_RMS_MM
+    assert rms_mm(res.metric, np.broadcast_to(face.vertices, res.metric.shape)).max() < RECOVERY_RMS_MM
     assert max(_angle_deg(r, p[:3, :3]) for r, p in zip(res.rotation, poses, strict=True)) < RECOVERY_POSE_DEG
     assert np.allclose(res.translation, [p[:3, 3] for p in poses], atol=0.01)  # cm
     # the metric face has the same size at any distance
@@ -106,7 +106,7 @@ def test_refine_against_own_neutral():
     pose = np.eye(4)
     pose[:3, 3] = [2, 1, -45]
     res = geom.solve_sequence(geom.project(own, pose))
-    assert 10 * np.sqrt(((res.metric[0] - own) ** 2).sum(axis=1).mean()) < RECOVERY_RMS_MM
+    assert rms_mm(res.metric[0], own) < RECOVERY_RMS_MM
 
 
 def test_weighted_similarity_recovers_known_transform():
