@@ -1,16 +1,30 @@
 #!/usr/bin/env python3
-"""Blendshape generation against ground truth: the ICT-FaceKit rig performed at 468 points.
+"""The blendshape engine against ground truth and against the PCA bound, on three kinds of data.
 
-Ground truth: ICT neutral + sum_j w_j(t) * (expression_j - neutral), sampled at the ICT vertices that
-correspond to facemorph's 468-vertex face (benchmarks/ict.py), with random sparse smooth trajectories
-(1 to 4 of the 53 shapes active at a time, weights in [0, 1]), Gaussian landmark noise of 0.5 mm per
-coordinate, 1500 frames at 30 fps. The model is generated online on the first two thirds; the last
-third is held out and fitted with the model frozen. Errors are against the noise-free truth.
+Every method runs on every data set in the same run, and every table shows every row:
 
-Compared in the same run: the default policy, the paper policy (tolerances 2, 10, 50 cm^2) and the
-PCA bound (an offline SVD of the training deltas with the same number of shapes, fitted unbounded).
+``ict``
+    The ICT-FaceKit rig (53 expressions) at the 468 face points (benchmarks/ict.py), random sparse
+    smooth trajectories (1-4 of the 53 shapes active), 0.5 mm landmark noise per coordinate, 1500
+    frames: 1000 to learn from, 500 held out. The true count is 53.
+``ict-sparse``
+    Harder: ICT's neutral varied in identity by a smooth random displacement field (a few mm: a
+    different person), 35 of the 53 expressions used, in sparse events with at most 4 active at once,
+    0.5 mm noise, 1000 + 500 frames. The true count is 35, and the true rig's own bounded fit is the
+    oracle.
+``clip:<name>``
+    The shared real clips' metric landmarks (the capture's geometry and filter, no rig), first half
+    to learn from, second half held out; errors against the observed landmarks (no truth).
 
-Usage: python benchmarks/blendshapes.py [--frames 1500] [--seed 0]
+Methods: facemorph's default policy, the paper's policy (tolerances 10 and 50 cm^2), and as
+references the PCA bound (an offline SVD of the training frames with as many shapes as the method
+kept, fitted unbounded to the held-out frames) and, where known, the oracle. Figures: shapes kept,
+held-out RMS median (mm, against the clean truth where there is one), its ratio to the PCA bound with
+the same number of shapes, the closed-lip gap error (mm), and the generation's cost per training frame
+(the online pass and the end of the take's refinement and pruning, over the training frames).
+Then the bounded fit's cost per frame at k = 50 against scipy's lsq_linear, in the same run.
+
+Usage: python benchmarks/blendshapes.py [--seed 0] [--no-clips]
 """
 
 from __future__ import annotations
@@ -25,95 +39,191 @@ from scipy.optimize import lsq_linear
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import shared_data, table, write_results
+from benchmarks.common import shared_clips, shared_data, table, write_results
 from benchmarks.ict import canonical_correspondences, load_ict
+from benchmarks.landmarks import CACHE
 from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import lip_gap_error_mm, pca_reconstruction, rms_mm
 from facemorph.synthetic import sparse_trajectories
 
 NOISE_CM = 0.05
+#: The identity variation of ict-sparse: a smooth field of this RMS (cm), length scale IDENTITY_SCALE_CM.
+IDENTITY_CM = 0.3
+IDENTITY_SCALE_CM = 4.0
+SPARSE_SHAPES = 35
+METHODS = {
+    "default": GenerationSettings(),
+    "paper, tolerance 10 cm^2": GenerationSettings(policy="paper", tolerance_sse=10.0),
+    "paper, tolerance 50 cm^2": GenerationSettings(policy="paper", tolerance_sse=50.0),
+}
+
+
+def ict_at_landmarks(data: Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """ICT's neutral (468, 3) and deltas (53, 468, 3) at the face points (cached)."""
+    import hashlib
+
+    src = data / "ict_facekit" / "generic_neutral_mesh.obj"
+    key = hashlib.sha256(f"{src.stat().st_size}{src.stat().st_mtime_ns}".encode()).hexdigest()[:10]
+    path = CACHE / f"ict_at_landmarks_{key}.npz"
+    if not path.is_file():
+        rig = load_ict(data)
+        idx = canonical_correspondences(rig)
+        CACHE.mkdir(parents=True, exist_ok=True)
+        np.savez(path, neutral=rig.neutral[idx], deltas=rig.deltas[:, idx], names=np.array(rig.names))
+    d = np.load(path)
+    return d["neutral"], d["deltas"], [str(n) for n in d["names"]]
+
+
+def identity_field(neutral: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(468, 3) a smooth random displacement of RMS :data:`IDENTITY_CM`: Gaussian kernels of width
+    :data:`IDENTITY_SCALE_CM` around 12 random vertices with random vectors."""
+    centres = neutral[rng.choice(len(neutral), 12, replace=False)]
+    d2 = ((neutral[:, None] - centres[None]) ** 2).sum(axis=2)
+    field = np.exp(-d2 / (2 * IDENTITY_SCALE_CM**2)) @ rng.normal(size=(12, 3))
+    return field * IDENTITY_CM / np.sqrt((field**2).sum(axis=1).mean())
+
+
+def synthetic_sets(data: Path, seed: int) -> dict[str, dict]:
+    neutral, deltas, names = ict_at_landmarks(data)
+    rng = np.random.default_rng(seed)
+    sets = {}
+    t = 1500
+    w = sparse_trajectories(t, len(names), rng, 30.0, max_active=4)
+    clean = neutral + np.einsum("tk,knc->tnc", w, deltas)
+    sets["ict"] = {"clean": clean, "noisy": clean + rng.normal(0, NOISE_CM, clean.shape), "neutral": neutral,
+                   "true_shapes": len(names), "oracle": (deltas, neutral)}
+    person = neutral + identity_field(neutral, rng)
+    used = np.sort(rng.choice(len(names), SPARSE_SHAPES, replace=False))
+    w = sparse_trajectories(t, SPARSE_SHAPES, rng, 30.0, max_active=4, hold_s=(0.3, 1.2))
+    clean = person + np.einsum("tk,knc->tnc", w, deltas[used])
+    sets["ict-sparse"] = {"clean": clean, "noisy": clean + rng.normal(0, NOISE_CM, clean.shape), "neutral": person,
+                          "true_shapes": SPARSE_SHAPES, "oracle": (deltas[used], person)}
+    return sets
+
+
+def clip_sets(data: Path) -> dict[str, dict]:
+    """The shared clips' metric landmarks through the capture's geometry and filter (no rig)."""
+    from benchmarks.arkit_rig import clip_inputs
+    from facemorph.capture import CaptureSettings, capture_landmarks
+
+    out = {}
+    for clip in shared_clips(data):
+        lm, _, _, size = clip_inputs(clip, None)
+        stream = [(i / 30.0, lm[i]) for i in range(len(lm))]
+        s = capture_landmarks(stream, size, settings=CaptureSettings(rig="none", keep_landmarks=True))
+        metric = s.metric[s.found].astype(np.float64)
+        out[f"clip:{clip.stem.split('_level')[0]}"] = {"clean": metric, "noisy": metric, "neutral": s.model.neutral,
+                                         "true_shapes": None, "oracle": None}
+    return out
+
+
+def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSettings | None) -> dict:
+    noisy, clean = ds["noisy"], ds["clean"]
+    split = 2 * len(noisy) // 3 if name.startswith("ict") else len(noisy) // 2
+    train, test, test_clean = noisy[:split], noisy[split:], clean[split:]
+    t0 = time.perf_counter()
+    model, _ = autogen(train, faces, settings=settings)
+    online = (time.perf_counter() - t0) / split
+    held = fit_sequence(model, test)
+    recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
+    e = rms_mm(recon, test_clean)
+    k = model.n_shapes
+    pca = np.median(rms_mm(pca_reconstruction(train, test, model.neutral, k), test_clean)) if k else np.nan
+    gap, closed = lip_gap_error_mm(recon, test_clean, ds["neutral"])
+    return {"shapes": k, "rms": float(np.median(e)), "pca": float(pca), "ratio": float(np.median(e) / pca) if k else
+            np.nan, "gap": gap, "closed": closed, "us": 1e6 * online}
+
+
+def oracle_row(name: str, ds: dict, faces: np.ndarray) -> dict:
+    deltas, neutral = ds["oracle"]
+    k = len(deltas)
+    model = BlendshapeModel(neutral, faces, np.ones((1, 468)), ["face"], deltas, [f"s{j}" for j in range(k)],
+                            np.zeros(k, np.int64))
+    split = 2 * len(ds["noisy"]) // 3
+    held = fit_sequence(model, ds["noisy"][split:])
+    recon = model.evaluate(held.weights.astype(np.float64))
+    e = rms_mm(recon, ds["clean"][split:])
+    pca = np.median(rms_mm(pca_reconstruction(ds["noisy"][:split], ds["noisy"][split:], neutral, k),
+                           ds["clean"][split:]))
+    gap, closed = lip_gap_error_mm(recon, ds["clean"][split:], neutral)
+    return {"shapes": k, "rms": float(np.median(e)), "pca": float(pca), "ratio": float(np.median(e) / pca),
+            "gap": gap, "closed": closed, "us": None}
+
+
+def fit_speed(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray, frames: np.ndarray) -> dict:
+    """The bounded fit per frame at k = 50 (one core, warm-started as a capture runs it), against
+    scipy's lsq_linear on the same frames; and the largest weight difference between the two."""
+    from threadpoolctl import threadpool_limits
+
+    k = 50
+    model = BlendshapeModel(neutral, faces, np.ones((1, 468)), ["face"], deltas[:k], [f"s{j}" for j in range(k)],
+                            np.zeros(k, np.int64))
+    solver = BoundedSolver(model, l2=0.0)
+    with threadpool_limits(1):
+        best = np.inf
+        for _ in range(3):
+            solver.reset()
+            t0 = time.perf_counter()
+            for f in frames:
+                solver.solve(f)
+            best = min(best, (time.perf_counter() - t0) / len(frames))
+        many = np.inf
+        for _ in range(3):  # offline: every frame at once, vectorised (the final refit's path)
+            t0 = time.perf_counter()
+            solver.solve_many(frames)
+            many = min(many, (time.perf_counter() - t0) / len(frames))
+        a = model.effective_deltas().reshape(k, -1).T
+        t0 = time.perf_counter()
+        diff = 0.0
+        for f in frames[:40]:
+            ref = lsq_linear(a, (f - neutral).reshape(-1), bounds=(0, 1), method="bvls", tol=1e-12).x
+            diff = max(diff, float(np.abs(solver.solve(f) - ref).max()))
+        lsq = (time.perf_counter() - t0) / 40
+    return {"us": 1e6 * best, "batch_us": 1e6 * many, "lsq_us": 1e6 * lsq, "max_weight_diff": diff}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=1500)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-clips", action="store_true", help="the synthetic sets only")
     args = parser.parse_args(argv)
     data = shared_data()
     if data is None:
         print("skipped: ../shared/data is absent (set FACEMORPH_SHARED to its path)")
         return 0
-    rig = load_ict(data)
-    idx = canonical_correspondences(rig)
     faces = load_canonical_face().faces
-    rng = np.random.default_rng(args.seed)
-    t = args.frames
-    w = sparse_trajectories(t, len(rig.names), rng, 30.0, max_active=4)
-    neutral_true = rig.neutral[idx]
-    clean = neutral_true + np.einsum("tk,knc->tnc", w, rig.deltas[:, idx])
-    noisy = clean + rng.normal(0, NOISE_CM, clean.shape)
-    split = 2 * t // 3
-    train, test, test_clean = noisy[:split], noisy[split:], clean[split:]
-
+    sets = synthetic_sets(data, args.seed)
+    if not args.no_clips:
+        sets.update(clip_sets(data))
     rows = []
-    runs = [("default", GenerationSettings()), ("default max 30", GenerationSettings(max_shapes=30))]
-    runs += [(f"paper sse={tol:g}", GenerationSettings(policy="paper", tolerance_sse=tol)) for tol in (2.0, 10.0, 50.0)]
-    models = {}
-    for name, settings in runs:
-        t0 = time.perf_counter()
-        model, _fit = autogen(train, faces, settings=settings)
-        gen_s = time.perf_counter() - t0
-        held = fit_sequence(model, test)
-        recon = model.evaluate(held.weights.astype(np.float64))
-        e = rms_mm(recon, test_clean)
-        gap, n_closed = lip_gap_error_mm(recon, test_clean, neutral_true)
-        models[name] = (model, float(np.median(e)))
-        rows.append({"method": name, "shapes": model.n_shapes, "held-out RMS median mm": round(float(np.median(e)), 3),
-                     "held-out RMS mean mm": round(float(e.mean()), 3), "p95 mm": round(float(np.quantile(e, 0.95)), 3),
-                     "closed-lip gap err mm": round(gap, 3), "closed frames": n_closed,
-                     "online us/frame": round(1e6 * gen_s / split, 1)})
-    neutral_est = models["default"][0].neutral
-    for k in sorted({models[name][0].n_shapes for name in ("default", "default max 30", "paper sse=10")}):
-        recon = pca_reconstruction(train, test, neutral_est, k)
-        e = rms_mm(recon, test_clean)
-        gap, n_closed = lip_gap_error_mm(recon, test_clean, neutral_true)
-        rows.append({"method": f"PCA bound k={k}", "shapes": k, "held-out RMS median mm": round(float(np.median(e)), 3),
-                     "held-out RMS mean mm": round(float(e.mean()), 3), "p95 mm": round(float(np.quantile(e, 0.95)), 3),
-                     "closed-lip gap err mm": round(gap, 3), "closed frames": n_closed, "online us/frame": ""})
-
-    # fit speed at k = 50, n = 468, one core: the true ICT shapes as a frozen model
-    k = 50
-    model50 = BlendshapeModel(neutral=neutral_true, faces=faces, group_weights=np.ones((1, 468)), group_names=["face"],
-                              deltas=rig.deltas[:k, idx], names=rig.names[:k], shape_group=np.zeros(k, np.int64))
-    solver = BoundedSolver(model50)
-    best = np.inf
-    for _ in range(3):
-        solver.reset()
-        t0 = time.perf_counter()
-        for f in test:
-            solver.solve(f)
-        best = min(best, (time.perf_counter() - t0) / len(test))
-    a = model50.effective_deltas().reshape(k, -1).T
-    t0 = time.perf_counter()
-    for f in test[:40]:
-        lsq_linear(a, (f - neutral_true).reshape(-1), bounds=(0, 1))
-    lsq = (time.perf_counter() - t0) / 40
-    cols = ["method", "shapes", "held-out RMS median mm", "held-out RMS mean mm", "p95 mm", "closed-lip gap err mm",
-            "closed frames", "online us/frame"]
-    print(table(rows, cols))
-    print(f"\nfit at k={k}, n=468: {1e6 * best:.1f} us/frame (best of 3); scipy lsq_linear: {1e6 * lsq:.0f} us/frame "
-          f"({lsq / best:.0f}x slower)")
-    d, p10 = models["default"], models["paper sse=10"]
-    pca_def = next(r for r in rows if r["method"] == f"PCA bound k={d[0].n_shapes}")["held-out RMS median mm"]
-    print(f"default / PCA bound at the same k: {d[1] / pca_def:.2f} (target <= 1.25)")
-    print(f"default shapes / paper (sse=10) shapes: {d[0].n_shapes}/{p10[0].n_shapes}, "
-          f"RMS {d[1]:.3f} vs {p10[1]:.3f} mm")
-    path = write_results("blendshapes", {"rows": rows, "fit_us_k50": 1e6 * best, "lsq_linear_us_k50": 1e6 * lsq,
-                                         "frames": t, "noise_mm_per_coordinate": NOISE_CM * 10})
+    for name, ds in sets.items():
+        for method, settings in METHODS.items():
+            r = evaluate(name, ds, faces, settings)
+            rows.append({"data": name, "method": method, **r})
+        if ds["oracle"] is not None:
+            rows.append({"data": name, "method": "oracle: the true rig, bounded fit", **oracle_row(name, ds, faces)})
+        print(f"{name} done", file=sys.stderr)
+    out = []
+    for r in rows:
+        true = sets[r["data"]]["true_shapes"]
+        out.append({"data": r["data"], "method": r["method"], "shapes": r["shapes"],
+                    "shapes / true": "" if true is None else round(r["shapes"] / true, 2),
+                    "held-out RMS median mm": round(r["rms"], 3), "PCA bound (same k) mm": round(r["pca"], 3),
+                    "x PCA bound": round(r["ratio"], 2), "lip gap err mm": round(r["gap"], 3),
+                    "generation ms/frame": "" if r["us"] is None else round(r["us"] / 1000, 2)})
+    print(table(out, list(out[0])))
+    neutral, deltas, _ = ict_at_landmarks(data)
+    speed = fit_speed(neutral, deltas, faces, sets["ict"]["noisy"][1000:1300])
+    print(f"\nfit at k=50, n=468, one core: {speed['us']:.1f} us/frame (best of 3; all frames at once "
+          f"{speed['batch_us']:.1f}); scipy lsq_linear (BVLS) "
+          f"{speed['lsq_us']:.0f} us/frame ({speed['lsq_us'] / speed['us']:.0f}x slower); largest weight "
+          f"difference {speed['max_weight_diff']:.1e}")
+    path = write_results("blendshapes", {"rows": out, "fit": speed, "seed": args.seed,
+                                         "noise_mm_per_coordinate": NOISE_CM * 10})
     print(f"wrote {path}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

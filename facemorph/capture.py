@@ -552,8 +552,9 @@ class Capture:
             self._calibrate()
         if self.generator is None:
             return
-        self.generator.finish()
-        if self.settings.refit and self._store is not None and self._store.count:
+        refit = bool(self.settings.refit and self._store is not None and self._store.count)
+        self.generator.finish(prune=refit)  # pruning renumbers the shapes: only when every frame is refitted
+        if refit:
             solver = self.generator.solver
             solver.reset()
             rows = np.asarray(self._metric_rows)

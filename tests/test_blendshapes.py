@@ -286,3 +286,70 @@ def test_model_load_refuses_bad_files(tmp_path, face):
              names=np.array(["a", "b"]))
     with pytest.raises(ValueError, match=r"wrong.npz: deltas"):
         BlendshapeModel.load(tmp_path / "wrong.npz")
+
+
+def _generator_with(face, deltas, frames_weights, noise_cm, seed=0):
+    """A one-group generator whose model is ``deltas`` and whose reservoir holds the frames
+    neutral + w @ deltas + noise (the end-of-take state, for the pruning tests)."""
+    rng = np.random.default_rng(seed)
+    k = len(deltas)
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"], deltas=np.asarray(deltas), names=[f"s{j}" for j in range(k)],
+                            shape_group=np.zeros(k, np.int64))
+    gen = AutoGenerator(model, GenerationSettings(groups="none"))
+    truth = face.vertices + np.einsum("tk,knc->tnc", frames_weights, np.asarray(deltas)[: frames_weights.shape[1]])
+    for f in truth + rng.normal(0, noise_cm, truth.shape):
+        gen._remember(f)
+    return gen
+
+
+def test_a_shape_that_only_explains_noise_does_not_pay_for_itself(face):
+    fields = expression_fields()
+    rng = np.random.default_rng(3)
+    real = np.stack([fields["jaw_open"], fields["smile_left"]])
+    noise_shape = rng.normal(0, 0.05, (468, 3))  # a shape born of landmark noise
+    w = rng.uniform(0, 1, (400, 2)) * (rng.uniform(size=(400, 2)) < 0.5)
+    gen = _generator_with(face, np.concatenate([real, noise_shape[None]]), w, noise_cm=0.05)
+    worth, cos = gen.shape_worth()
+    assert worth[:2].min() > 10 and worth[2] < 1.0  # in units of the shape's description cost
+    assert np.allclose(np.diag(cos), 1.0)
+    removed = gen.prune()
+    assert removed == ["s2"] and gen.model.names == ["s0", "s1"]
+
+
+def test_parallel_shapes_are_merged_and_the_rest_kept(face):
+    fields = expression_fields()
+    rng = np.random.default_rng(4)
+    jaw, smile = fields["jaw_open"], fields["smile_left"]
+    twin = 0.5 * jaw + rng.normal(0, 1e-3, jaw.shape)  # the same motion again (cosine ~1)
+    w = rng.uniform(0, 1, (400, 3)) * (rng.uniform(size=(400, 3)) < 0.5)
+    gen = _generator_with(face, np.stack([jaw, smile, twin]), w, noise_cm=0.02)
+    removed = gen.prune()
+    assert len(removed) == 1 and removed[0] in ("s0", "s2") and "s1" in gen.model.names
+    # what is left still explains the frames (the survivor absorbed its twin)
+    x = gen._buffer[: gen._buffered]
+    fit = gen.solver.fit_many(x)
+    assert np.median(fit.rms_mm) < 0.5
+
+
+def test_named_shapes_are_never_pruned(face):
+    fields = expression_fields()
+    rng = np.random.default_rng(5)
+    idle = rng.normal(0, 0.05, (468, 3))
+    w = rng.uniform(0, 1, (300, 1))
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"], deltas=np.stack([fields["jaw_open"], idle]),
+                            names=["jawOpen", "mouthClose"], shape_group=np.zeros(2, np.int64))
+    gen = AutoGenerator(model, GenerationSettings(groups="none"), prior={"jawOpen": fields["jaw_open"],
+                                                                          "mouthClose": idle})
+    for f in face.vertices + w[:, :, None] * fields["jaw_open"][None] + rng.normal(0, 0.05, (300, 468, 3)):
+        gen._remember(f)
+    assert gen.prune() == [] and gen.model.names == ["jawOpen", "mouthClose"]
+
+
+def test_autogen_weights_follow_the_pruned_model():
+    perf = synthetic_performance(400, seed=9)
+    model, fit = autogen(perf.frames, perf.faces)
+    assert fit.weights.shape == (400, model.n_shapes)
+    valid = fit.valid
+    assert np.all(fit.weights[valid] >= 0) and np.all(fit.weights[valid] <= 1)

@@ -40,8 +40,24 @@ POLICIES = ("default", "paper")
 #: residual points its way with at least this cosine.
 SATURATED = 1e-3
 EXTEND_COS = 0.7
-#: Refinement rounds at the end of a take (online rounds are 1 every ``refine_every`` frames).
-FINAL_REFINE_ITERATIONS = 3
+#: Refinement rounds at the end of a take (online rounds are 1 every ``refine_every`` frames): the
+#: alternation has converged by 6 on benchmarks/blendshapes.py (3: +0.5% held-out RMS, 12: the same).
+FINAL_REFINE_ITERATIONS = 6
+#: A generated shape is kept only when it pays for itself (minimum description length). Removing shape
+#: j raises the reservoir's sum of squared errors by about dSSE_j = sum_t a_tj^2 / (H^-1)_jj (the
+#: least-squares increase, the other shapes compensating); describing it costs (p / 2) log T nats for
+#: its p = 3n coordinates over T frames, which is p sigma^2 log T in squared error, sigma^2 the
+#: residual's variance per coordinate (the noise). A shape is kept when dSSE_j >= MDL_KEEP * cost.
+#: benchmarks/blendshapes.py: 1.0 removes 2-5 of 43-60 shapes that explained noise, at the same held-out
+#: RMS (+-1%); 2.0 removes a third of them and costs 2-3% RMS on ICT.
+MDL_KEEP = 1.0
+#: Pruning rounds at the end of a take: each removes the weaker half of the shapes under MDL_KEEP
+#: (removing one changes what the others are worth) and refines the rest MDL_REFINE times.
+MDL_ROUNDS = 8
+MDL_REFINE = 2
+#: Two shapes of one group whose effective deltas have at least this cosine are one motion: the one
+#: the frames use less is removed, and the refinement lets the other absorb it.
+MERGE_COS = 0.95
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
 REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
@@ -84,7 +100,9 @@ class GenerationSettings:
     l2: float = 1e-4
     lt: float = 0.0
     refine_every: int = 300
-    buffer_frames: int = 600
+    #: frames remembered (a uniform reservoir) for refining the shapes: one minute at 30 fps, 15 MB
+    #: at 468 points. 600 frames of a 1000-frame take: +7% held-out RMS (benchmarks/blendshapes.py)
+    buffer_frames: int = 1800
     seed: int = 0
     #: the refinement's pull of named shapes toward their template (PRIOR_REL)
     prior_weight: float = PRIOR_REL
@@ -186,6 +204,7 @@ class AutoGenerator:
         self._rng = np.random.default_rng(self.settings.seed)
         self.refinements = 0
         self.extended = 0
+        self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`)
         #: what the last frame's generation test compared with the threshold (mm): the largest group
         #: RMS of the regularised residual (default policy), or the frame RMS (paper policy)
         self.last_signal_mm = float("nan")
@@ -519,10 +538,55 @@ class AutoGenerator:
         self.extended += 1
         return True
 
-    def finish(self, iterations: int = FINAL_REFINE_ITERATIONS) -> None:
-        """End of a take: refine every shape on the remembered frames (default policy only)."""
+    def shape_worth(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """What each shape is worth on the remembered frames, in units of its description cost
+        (:data:`MDL_KEEP`), and the (k, k) cosines between the effective shapes (M-weighted)."""
+        k = self.model.n_shapes
+        if k == 0 or self._buffered < 2:
+            return np.full(k, np.inf), np.zeros((k, k))
+        x = self._buffer[: self._buffered]
+        sv = self.solver
+        a = sv.solve_many(x, chain=False, targets=self._buffer_target_rows())
+        r = x.reshape(len(x), -1) - sv._neutral - a @ sv._a
+        p = r.shape[1]
+        sigma2 = float(np.einsum("ij,ij->", r, r)) / (len(x) * p)
+        h_inv = np.linalg.inv(sv.hessian())
+        gain = (a**2).sum(axis=0) / np.maximum(np.diag(h_inv), 1e-300)
+        cost = max(p * sigma2 * np.log(len(x)), 1e-300)
+        norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
+        return gain / cost, sv._gram / np.outer(norms, norms)
+
+    def prune(self, rounds: int = MDL_ROUNDS) -> list[str]:
+        """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`) and merge
+        near-parallel ones (:data:`MERGE_COS`), refining the rest after each round; named shapes stay.
+        Returns the names removed."""
+        removed: list[str] = []
+        for _ in range(rounds):
+            worth, cos = self.shape_worth()
+            generated = ~self.named()
+            weak = np.flatnonzero(generated & (worth < MDL_KEEP))
+            drop = set(weak[np.argsort(worth[weak])][: max(1, len(weak) // 2)].tolist()) if len(weak) else set()
+            same = self.model.shape_group[:, None] == self.model.shape_group[None, :]
+            for i, j in zip(*np.nonzero(np.triu(np.abs(cos) >= MERGE_COS, 1) & same), strict=True):
+                if generated[i] and generated[j] and not drop & {int(i), int(j)}:
+                    drop.add(int(i) if worth[i] < worth[j] else int(j))
+            if not drop:
+                break
+            removed += [self.model.names[j] for j in sorted(drop)]
+            self.remove_shapes(sorted(drop))
+            self.refine(MDL_REFINE)
+        if removed:
+            log.info("removed %d shapes that did not pay for themselves: %s", len(removed), ", ".join(removed))
+        return removed
+
+    def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
+        """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
+        shapes that do not pay for themselves (default policy only). Pruning renumbers the shapes: the
+        frames are to be refitted after it."""
         if self.settings.policy == "default" and self.settings.refine_every:
             self.refine(iterations)
+            if prune:
+                self.pruned = self.prune()
 
     def run(self, frames: NDArray[np.float64]) -> SequenceFit:
         """Step through (T, n, 3) frames (NaN frames are gaps), then :meth:`finish`.
@@ -530,7 +594,11 @@ class AutoGenerator:
         The per-frame results are those of the online pass (the model as it was at each frame).
         """
         fit = _collect(self, frames, grow=True)
+        names = list(self.model.names)
         self.finish()
+        if self.model.names != names:  # pruned: the online weights of the shapes kept, in their order
+            col = [names.index(n) for n in self.model.names]
+            fit.weights = fit.weights[:, col]
         return fit
 
 
