@@ -29,7 +29,7 @@ $(BIN)/python:
 
 # Re-installs only when the package metadata changes.
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/python -m pip install --quiet -e '.[test,openvino]'
+	$(BIN)/python -m pip install --quiet -e '.[test,openvino,batch]'
 	@touch $(STAMP)
 
 # Builds the ONNX models into the cache (outside git) once; later runs only verify the hashes.

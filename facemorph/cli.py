@@ -378,6 +378,64 @@ def _frames_left(input_spec: str, output: Path, settings) -> int | None:
     return held if held >= total else None
 
 
+def cmd_batch(args: argparse.Namespace) -> int:
+    import time
+
+    from . import batch
+
+    if args.stream or args.live:
+        raise UserError(f"--{'stream' if args.stream else 'live'}: a batch reads files as fast as it can and "
+                        "streams nothing")
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers: expected >= 1, got {args.workers}")
+    exports = [f.strip() for f in args.export.split(",") if f.strip()]
+    from .export.formats import FORMATS
+
+    bad = [f for f in exports if f not in FORMATS]
+    if bad:
+        raise UserError(f"--export: expected some of {','.join(FORMATS)}, got {','.join(bad)}")
+    settings = _capture_settings(args)
+    paths = batch.collect_inputs(args.inputs)
+    bar = _progress(len(paths), "batch")
+    bar.unit = "clip"
+
+    def on_result(row: dict[str, Any]) -> None:
+        bar.update(1)
+        bar.set_postfix(last=f"{Path(row['input']).name} {row['status']}"
+                        + (f" {row['fps']} frames/s" if row.get("fps") else ""), refresh=False)
+        if row["status"] == "failed":
+            log.warning("%s: %s", row["input"], row["error"])
+
+    t0 = time.perf_counter()
+    try:
+        rows = batch.run(paths, args.output, settings, None if args.ray == "local" else args.ray, args.workers,
+                         exports, on_result=on_result)
+    finally:
+        bar.close()
+    totals = batch.totals(rows, time.perf_counter() - t0)
+    _emit(args, totals, f"{totals['ok']} ok, {totals['failed']} failed, {totals['skipped']} skipped in "
+          f"{totals['seconds']} s ({totals['clips_per_minute']} clips/min) -> {Path(args.output) / batch.SUMMARY}")
+    return 0 if totals["failed"] == 0 else 1
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import time
+
+    from . import sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers: expected >= 1, got {args.workers}")
+    config = sweep.load_config(args.config)
+    t0 = time.perf_counter()
+    result = sweep.run(config, args.output, None if args.ray == "local" else args.ray, args.workers)
+    seconds = round(time.perf_counter() - t0, 2)
+    summary = {"runs": len(result.rows), "failed": sum(r["status"] == "failed" for r in result.rows),
+               "seconds": seconds, "table": str(result.table), "plots": [str(p) for p in result.plots]}
+    _emit(args, summary, f"{summary['runs']} runs ({summary['failed']} failed) in {seconds} s -> {result.table}, "
+          f"{len(result.plots)} plots")
+    return 0 if summary["failed"] == 0 else 1
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from .session import Session
 
@@ -392,7 +450,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from .blendshapes import BlendshapeModel
-    from .export import write_csv, write_glb, write_obj_shapes
+    from .export.formats import export
     from .files import load_npz
     from .session import Session
 
@@ -416,30 +474,8 @@ def cmd_export(args: argparse.Namespace) -> int:
         from .export.material import neutral_frame_texture
 
         material = neutral_frame_texture(session, args.session)
-    if session is not None and args.fps is not None:
-        from .export.animation import resampled_session
-
-        session = resampled_session(session, float(args.fps))
     _make_parent(out if fmt != "obj" else out / "x")
-    if fmt == "glb":
-        if session is None or args.shapes_only:
-            write_glb(out, model, material=material)
-        else:
-            write_glb(out, model, session.weights, session.timestamps, session.pose, "STEP" if args.step else "LINEAR",
-                      session.gaze, session.eye_centres, material)
-        written = [out]
-    elif fmt == "livelink":
-        from .export.livelink import write_livelink_csv
-
-        written = [write_livelink_csv(out, session, args.fps)]
-    elif fmt == "csv":
-        written = [write_csv(out, session)]
-    elif fmt == "usd":
-        from .export.usd import write_usd
-
-        written = [write_usd(out, session, args.fps, material)]
-    else:
-        written = write_obj_shapes(out, model)
+    written = export(out, fmt, model, session, args.fps, material, args.step, args.shapes_only)
     summary = {"format": fmt, "written": [str(p) for p in written], "blendshapes": model.n_shapes,
                "frames": session.n_frames if session is not None else 0}
     _emit(args, summary, f"exported {fmt}: {len(written)} file(s) -> {out}")
@@ -670,6 +706,13 @@ def _add_capture_args(p: argparse.ArgumentParser) -> None:
                         "held at the start out of the neutral)")
 
 
+def _add_capture_flags(p: argparse.ArgumentParser) -> None:
+    """Every flag of a capture: generation, the rig and filter, the source (capture and batch)."""
+    _add_generation_args(p)
+    _add_capture_args(p)
+    _add_source_args(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="facemorph", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"facemorph {__version__}")
@@ -728,9 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the session at -o")
     p.add_argument("--force", action="store_true", help="replace an existing session")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
-    _add_generation_args(p)
-    _add_capture_args(p)
-    _add_source_args(p)
+    _add_capture_flags(p)
     p.set_defaults(func=cmd_capture)
 
     p = sub.add_parser("export", help="a session or model to GLB/glTF, CSV, Live Link Face CSV, USD or OBJ")
@@ -806,6 +847,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="480x360", help="WxH pixels")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("batch", help="capture many clips on Ray workers: OUTDIR/<name>/session.npz and summary.csv")
+    p.add_argument("inputs", nargs="+", help="video files, image folders, folders of them, or a .txt manifest "
+                                             "(one path a line)")
+    p.add_argument("-o", "--output", required=True, help="OUTDIR: a folder per clip, and summary.csv")
+    p.add_argument("--ray", default="local", help="local: Ray on this machine; auto or HOST:PORT: a running "
+                                                  "cluster (ray start --head)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU)")
+    p.add_argument("--export", default="", help="formats per clip, comma-separated: glb,livelink,csv,usd,obj")
+    p.add_argument("--json", action="store_true", help="print the totals as JSON on stdout")
+    _add_capture_flags(p)
+    p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("sweep", help="an experiment grid (settings x inputs) from a TOML file: a results table "
+                                     "and the paper's plots")
+    p.add_argument("config", help="CONFIG.toml (see examples/sweep.toml)")
+    p.add_argument("-o", "--output", required=True, help="OUTDIR: results.csv, the plots, a folder per run")
+    p.add_argument("--ray", default="local", help="local, auto or HOST:PORT, as for batch")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU)")
+    p.add_argument("--json", action="store_true", help="print the totals as JSON on stdout")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("info", help="a readable summary of a session")
     p.add_argument("session", help="SESSION.npz (or a model .npz)")

@@ -124,6 +124,19 @@ def resolve_backend(backend: str | None = None) -> str:
     return backend
 
 
+#: Compiled networks kept for the life of the process, once :func:`keep_loaded` is on: a batch worker
+#: captures clip after clip with the same networks (one capture at a time per process: a runner's
+#: outputs are valid until its next call).
+_kept: dict[tuple[str, int, bool, str], Callable] | None = None
+
+
+def keep_loaded(on: bool = True) -> None:
+    """Keep every network this process compiles, and hand the same one to later captures (``on``),
+    or forget them (off)."""
+    global _kept
+    _kept = {} if on else None
+
+
 def make_runner(path: Path, threads: int = 1, flush_denormals: bool = False, backend: str | None = None) -> Callable:
     """A function ``x -> outputs`` for one ONNX file on the chosen backend: the outputs in the
     graph's order (:mod:`facemorph.models.convert` keeps TFLite's), valid until the next call.
@@ -134,6 +147,16 @@ def make_runner(path: Path, threads: int = 1, flush_denormals: bool = False, bac
     its own landmark thread. OpenVINO flushes denormals on its own worker threads.
     """
     chosen = resolve_backend(backend)
+    key = (str(path), int(threads), bool(flush_denormals), chosen)
+    if _kept is not None and key in _kept:
+        return _kept[key]
+    run = _make_runner(path, threads, flush_denormals, chosen, backend)
+    if _kept is not None:
+        _kept[key] = run
+    return run
+
+
+def _make_runner(path: Path, threads: int, flush_denormals: bool, chosen: str, backend: str | None) -> Callable:
     if chosen == "openvino":
         try:
             return _openvino_runner(path, threads)
