@@ -531,26 +531,68 @@ def _correspondences(args: argparse.Namespace, source, target_v, target_f):
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
-    from .export import write_glb
     from .retarget.rigs import load_mesh_cm, transfer_model
 
     source = _load_source_model(args.model)
     tv, tf, units = load_mesh_cm(args.target, args.units)
     si, ti, info = _correspondences(args, source, tv, tf)
     far_distance = None if args.far_distance is None else float(args.far_distance)
-    model, dt = transfer_model(source, tv, tf, si, ti, order=args.order, far=args.far, far_distance=far_distance)
+    proxy = args.proxy if args.proxy in ("auto", "off") else _proxy_size(args.proxy)
+    if args.method == "gradient" and (args.proxy != "auto" or args.order != 2 or args.far != "still"):
+        raise UserError("--method gradient: --proxy, --order and --far belong to the biharmonic solve")
+    extra = {"order": args.order, "far": args.far, "proxy": proxy} if args.method == "biharmonic" else {}
+    model, dt = transfer_model(source, tv, tf, si, ti, method=args.method, far_distance=far_distance, **extra)
     out = model.save(args.output)
     written = [str(out)]
     if args.glb:
-        written.append(str(write_glb(args.glb, model)))
+        written.append(str(_write_target_glb(Path(args.glb), model, args.target, units)))
     rep = dt.report
     summary = {"written": written, "shapes": model.n_shapes, "target_vertices": model.n_vertices,
                "target_units": units, "correspondences": info, "constrained": rep.n_constrained,
                "far": rep.n_far, "free": rep.n_free, "factor_seconds": round(rep.factor_seconds, 3),
                "mesh": rep.mesh.summary()}
+    cleaning = getattr(dt, "cleaning", None)
+    if cleaning is not None:
+        summary.update({"cleaning": cleaning.as_dict(), "proxy_vertices": dt.proxy_vertices})
+        for line in cleaning.lines():
+            log.info("target: %s", line)
+        log.info("solved on a proxy of %d vertices, carried back to all %d", dt.proxy_vertices, model.n_vertices)
     _emit(args, summary, f"transferred {model.n_shapes} shapes onto {model.n_vertices} vertices ({info['method']} "
           f"correspondences, {rep.n_far} still/rigid vertices) -> {out}")
     return 0
+
+
+def _write_target_glb(path: Path, model, target: str, units: str) -> Path:
+    """The transferred rig as GLB, with the target's own UVs and texture when it has them (its
+    vertices split at UV seams for glTF: said in the log)."""
+    from dataclasses import replace
+
+    from .export import write_glb
+    from .export.material import textured
+    from .meshio import UNIT_TO_CM
+    from .texture import read_texture, split_at_seams
+
+    tex = read_texture(target, model.neutral / UNIT_TO_CM.get(units, 1.0), model.faces)
+    if tex is None:
+        return write_glb(path, model)
+    source, faces, uv = split_at_seams(model.faces, tex.corner_uv)
+    split = replace(model, neutral=model.neutral[source], faces=faces, group_weights=model.group_weights[:, source],
+                    deltas=model.deltas[:, source])
+    if len(source) != model.n_vertices:
+        log.info("GLB: the target's texture (%dx%d) and UVs carried; %d vertices in the GLB for the model's %d "
+                 "(split at UV seams; the model keeps its own)", tex.image.shape[1], tex.image.shape[0], len(source),
+                 model.n_vertices)
+    return write_glb(path, split, material=textured(tex.image, uv))
+
+
+def _proxy_size(text: str) -> int:
+    try:
+        size = int(text)
+    except ValueError:
+        size = -1
+    if size < 100:
+        raise UserError(f"--proxy: expected auto, off or a proxy size >= 100 vertices, got {text!r}")
+    return size
 
 
 def _map_method(args: argparse.Namespace, source, target) -> str:
@@ -805,6 +847,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reach of the correspondences, cm (default: 6 x their median spacing)")
     p.add_argument("-o", "--output", required=True, help="output model .npz")
     p.add_argument("--glb", default=None, help="also write the transferred rig as GLB")
+    p.add_argument("--method", default="biharmonic", choices=("biharmonic", "gradient"),
+                   help="biharmonic: a smooth field through the correspondences; gradient: deformation transfer "
+                        "of the source triangles' gradients (Sumner-Popovic)")
+    p.add_argument("--proxy", default="auto",
+                   help="auto: targets over 200k vertices are cleaned (pymeshlab) and solved on a 50k-vertex "
+                        "proxy, carried back to every vertex; off: the full solve; N: a proxy of N vertices")
     p.set_defaults(func=cmd_transfer)
 
     for verb, helptext in (("match", "solve a conversion map between a model's shapes and a target rig's"),

@@ -14,6 +14,9 @@ def warm_up() -> None:
     bpp_warm_up()
     pts = np.random.default_rng(0).normal(size=(8, 3))
     robust_similarity_one(pts, pts * 2.0 + 1.0, np.ones(8), 0.5, 2, 1e-3)
+    from .retarget.scan import gather
+
+    gather(np.arange(1), np.zeros((1, 3), np.int64), np.full((1, 3), 1 / 3), np.zeros((1, 2, 3)), 1)
     from .render import _compiled_fill
 
     img, zbuf = np.zeros((4, 4, 3)), np.full((4, 4), np.inf)

@@ -86,3 +86,22 @@ def test_addon_osc_parser_reads_python_osc_bundles():
                                     "/VMC/Ext/Bone/Pos"]
     assert msgs[0][1][0] == "a" and msgs[1][1][1] == pytest.approx(0.9)
     assert msgs[3][1][0] == "Head" and len(msgs[3][1]) == 8
+
+
+def test_blender_opens_a_transferred_rig_with_the_targets_texture(tmp_path):
+    from facemorph.export import read_glb
+
+    from .test_scan_transfer import textured_rig
+
+    if not BLENDER_PY.exists():
+        pytest.fail("Blender is not installed: run `make setup` (it makes .venv-blender with bpy)")
+    path = textured_rig(tmp_path, "obj")
+    out = subprocess.run([str(BLENDER_PY), str(ROOT / "tools" / "blender_check.py"), str(path), "30"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(next(x for x in out.stdout.splitlines() if x.startswith("FACEMORPH_JSON ")).split(" ", 1)[1])
+    back = read_glb(path)
+    assert got["names"] == ["jaw_open", "smile_left"] and got["uv_layers"] == 1
+    assert [96, 64] in got["images"]
+    # Blender merges no vertices on import: the GLB's, split at the UV seam
+    assert got["vertices"] == len(back["neutral"])

@@ -2,7 +2,8 @@
 
 Runs inside the Blender venv (bpy from PyPI): python tools/blender_check.py FILE.glb FPS FRAME [FRAME ...]
 Reports the shape-key names (without "Basis"), each key's value at the given scene frames, and the
-head empty's world rotation matrix (Blender axes: Z up) at those frames.
+head empty's world rotation matrix (Blender axes: Z up) at those frames, the mesh's UV layers and
+the images the file brought (width, height).
 """
 
 import json
@@ -31,7 +32,10 @@ def main() -> int:
         m = head.matrix_world.to_3x3() if head is not None else None
         rotations.append([list(row) for row in m] if m is not None else None)
     print("FACEMORPH_JSON " + json.dumps({"names": names, "values": values, "rotations": rotations,
-                                          "meshes": len(meshes), "head": head.name if head else None}))
+                                          "meshes": len(meshes), "head": head.name if head else None,
+                                          "uv_layers": len(mesh.data.uv_layers),
+                                          "images": [list(img.size) for img in bpy.data.images],
+                                          "vertices": len(mesh.data.vertices)}))
     return 0
 
 

@@ -86,11 +86,15 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
 
     v = (model.neutral * CM_TO_M).astype(np.float32)
     pos = accessor(v, g.VEC3, g.FLOAT, ARRAY, minmax=True)
-    nrm = accessor(vertex_normals(model.neutral, model.faces).astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
+    base_normals = vertex_normals(model.neutral, model.faces)
+    nrm = accessor(base_normals.astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
     idx = accessor(model.faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
     targets = []
     for d in model.effective_deltas():
-        targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True)})
+        # each shape's normals too (as NORMAL deltas): a viewer then shades the expression, not the neutral
+        dn = (vertex_normals(model.neutral + d, model.faces) - base_normals).astype(np.float32)
+        targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True),
+                        "NORMAL": accessor(dn, g.VEC3, g.FLOAT, ARRAY)})
     attributes = g.Attributes(POSITION=pos, NORMAL=nrm)
     pbr = g.PbrMetallicRoughness(baseColorFactor=[*map(float, material.base_colour), 1.0],
                                  metallicFactor=float(material.metallic), roughnessFactor=float(material.roughness))

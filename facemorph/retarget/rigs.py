@@ -146,19 +146,43 @@ def correspondences(source: BlendshapeModel, target_vertices: NDArray[np.float64
     return np.arange(source.n_vertices), reg.target_index, info
 
 
+#: How the motion is carried: the biharmonic field through the correspondences (:mod:`.transfer`,
+#: with a proxy at scan size: :mod:`.scan`), or the source triangles' deformation gradients
+#: (:mod:`.gradient`; measured worse on ICT: benchmarks/scan_transfer.py).
+TRANSFER_METHODS = ("biharmonic", "gradient")
+
+
 def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64], target_faces: NDArray[np.int64],
                    source_index: NDArray[np.int64], target_index: NDArray[np.int64], **kwargs: Any,
                    ) -> tuple[BlendshapeModel, DeformationTransfer]:
-    """The source's shapes carried onto the target mesh (kwargs go to :class:`DeformationTransfer`).
+    """The source's shapes carried onto the target mesh (kwargs go to :func:`.scan.make_transfer`:
+    ``proxy`` and those of :class:`DeformationTransfer`; a scan-size target is solved on a proxy).
 
     The result has the target as its neutral and the transferred *effective* shapes (group weights
     applied) as deltas; names, group names and each shape's group are the source's, and every group
     weight is 1 on the target so evaluating the result reproduces the transfer exactly. Any session's
     weights for the source drive it unchanged.
     """
-    dt = DeformationTransfer(target_vertices, target_faces, target_index, source.neutral[source_index], **kwargs)
-    deltas = dt.transfer(source.effective_deltas()[:, source_index]) if source.n_shapes else np.zeros(
-        (0, len(target_vertices), 3))
+    from .scan import make_transfer
+
+    method = kwargs.pop("method", "biharmonic")
+    if method not in TRANSFER_METHODS:
+        raise ValueError(f"method: expected one of {TRANSFER_METHODS}, got {method!r}")
+    if method == "gradient":
+        from .gradient import GradientTransfer
+
+        if len(source.faces) == 0:
+            raise ValueError("method: 'gradient' needs a source mesh with triangles; this source has none")
+        if set(kwargs) - {"far_distance"}:
+            raise ValueError(f"method: 'gradient' takes far_distance only, got {', '.join(sorted(kwargs))} (the "
+                             "biharmonic solve's)")
+        dt = GradientTransfer(target_vertices, target_faces, target_index, source.neutral, source.faces,
+                              source_index, **kwargs)
+        src = source.effective_deltas()
+    else:
+        dt = make_transfer(target_vertices, target_faces, target_index, source.neutral[source_index], **kwargs)
+        src = source.effective_deltas()[:, source_index]
+    deltas = dt.transfer(src) if source.n_shapes else np.zeros((0, len(target_vertices), 3))
     g = len(source.group_names)
     model = BlendshapeModel(target_vertices, target_faces, np.ones((g, len(target_vertices))), list(source.group_names),
                             deltas, list(source.names), source.shape_group.copy())

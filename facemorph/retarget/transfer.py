@@ -57,6 +57,19 @@ class TransferReport:
     factor_seconds: float
 
 
+def solve_nodes(rep: MeshReport, faces: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64],
+                                                                    NDArray[np.int64]]:
+    """What a transfer solves on: the merged, referenced vertices ("nodes"). Returns the nodes (their
+    first vertex index), each vertex's node (-1: unreferenced), and the good faces in node indices."""
+    node_of = rep.representative
+    referenced = np.ones(rep.n_vertices, bool)
+    referenced[rep.unreferenced] = False
+    nodes = np.unique(node_of[referenced])
+    local = np.full(rep.n_vertices, -1, np.int64)
+    local[nodes] = np.arange(len(nodes))
+    return nodes, local, local[node_of[faces[rep.good_faces]]]
+
+
 class DeformationTransfer:
     """Precomputed transfer onto one target mesh; :meth:`transfer` maps any number of shapes.
 
@@ -105,14 +118,8 @@ class DeformationTransfer:
         log.info("transfer: similarity source -> target scale %.4g, residual median %.3g target units",
                  s, float(np.median(resid)))
 
-        # solve on the merged, referenced vertices ("nodes")
+        nodes, local, faces = solve_nodes(rep, f)
         node_of = rep.representative
-        referenced = np.ones(self.n, bool)
-        referenced[rep.unreferenced] = False
-        nodes = np.unique(node_of[referenced])
-        local = np.full(self.n, -1, np.int64)
-        local[nodes] = np.arange(len(nodes))
-        faces = local[node_of[f[rep.good_faces]]]
         vn = v[nodes]
         self._constraint_node = local[node_of[idx]]
         if (self._constraint_node < 0).any():
@@ -194,6 +201,17 @@ class DeformationTransfer:
             unref = self.mesh.unreferenced
             out[:, unref] = self._rigid_at(y_c.reshape(-1, k, 3), self._v[unref])
         return out
+
+    def rigid_at(self, deltas: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
+        """(k, p, 3) the displacement at ``positions`` (target units) of the best rigid motion of the
+        correspondences under source deltas (k, c, 3): what ``far="rigid"`` gives far vertices."""
+        d = as_array("deltas", deltas, np.float64)
+        d = d[None] if d.ndim == 2 else d
+        if d.ndim != 3 or d.shape[1:] != (self._average.shape[1], 3):
+            raise ValueError(f"deltas: expected shape (k, {self._average.shape[1]}, 3), got {d.shape}")
+        moved = self._scale * d @ self._rotation.T
+        y_c = self._average @ moved.transpose(1, 0, 2).reshape(moved.shape[1], len(d) * 3)
+        return self._rigid_at(y_c.reshape(-1, len(d), 3), check_vertices("positions", positions))
 
     def _rigid_far(self, y_c: NDArray[np.float64]) -> NDArray[np.float64]:
         pos = self._v[self._nodes[self._far_nodes]]

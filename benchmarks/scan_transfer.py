@@ -1,0 +1,159 @@
+#!/usr/bin/env python3
+"""Dense transfer at scan scale: the ICT head subdivided to ~1.7 M vertices, proxy against full solve.
+
+Ground truth: the ICT-FaceKit head (26,719 vertices, 53 expressions) subdivided by midpoint
+subdivision (``igl.upsample``: every triangle into four, new vertices at edge midpoints). The original
+vertices keep their indices, and midpoint subdivision is linear, so the true shapes are exact.
+Source: 468 ICT face vertices by farthest-point sampling (as ``benchmarks/retarget.py``), the 53
+expression deltas restricted to them. Each configuration runs in its own process, timed from the
+mesh in memory to the 53 shapes on every vertex (preparation, proxy, factorisation, solve, carry-back),
+with the process's peak RSS. Error: mean vertex error over the ICT face region's original vertices,
+relative to the mean true displacement, per shape, then averaged (as benchmarks/retarget.py).
+
+Usage: python benchmarks/scan_transfer.py [--full-at 1]   (subdivision levels solved in full too)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import shared_or_skip, table, write_results
+from ict import FACE_REGION, load_ict
+from retarget import errors, farthest_points
+
+CACHE = Path(__file__).resolve().parent / ".cache"
+BLINKS = ("eyeBlink_L", "eyeBlink_R")
+
+
+def ict_cached(shared: Path) -> dict[str, np.ndarray]:
+    src = shared / "ict_facekit" / "generic_neutral_mesh.obj"
+    path = CACHE / f"ict_full_{src.stat().st_size}_{src.stat().st_mtime_ns}.npz"
+    if not path.is_file():
+        rig = load_ict(shared)
+        CACHE.mkdir(parents=True, exist_ok=True)
+        np.savez(path, neutral=rig.neutral, faces=rig.faces, deltas=rig.deltas, names=np.array(rig.names))
+    d = np.load(path)
+    return {k: d[k] for k in d.files}
+
+
+def child(levels: int, mode: str, proxy_size: int) -> dict:
+    """One configuration, in this process: the numbers as JSON."""
+    import igl
+
+    from facemorph.retarget.scan import make_transfer
+
+    shared = shared_or_skip()
+    d = ict_cached(shared)
+    v, f = d["neutral"], d["faces"]
+    for _ in range(levels):
+        v, f = igl.upsample(v, f)[:2]
+    corr = farthest_points(d["neutral"][:FACE_REGION], 468)
+    t0 = time.perf_counter()
+    dt = make_transfer(v, f, corr, d["neutral"][corr], proxy=proxy_size if mode == "proxy" else "off")
+    pred = dt.transfer(d["deltas"][:, corr])
+    seconds = time.perf_counter() - t0
+    e, r = errors(pred[:, : len(d["neutral"])], d["deltas"])
+    names = [str(n) for n in d["names"]]
+    out = {"vertices": len(v), "mode": mode, "seconds": seconds, "peak_rss_gib": resource.getrusage(
+        resource.RUSAGE_SELF).ru_maxrss / 2**20, "mean_relative": float(r.mean()), "mean_error_mm": float(e.mean()),
+        "blink_relative": float(np.mean([r[names.index(b)] for b in BLINKS]))}
+    if mode == "proxy":
+        out.update({"proxy_vertices": dt.proxy_vertices, "prepare_s": dt.cleaning.seconds,
+                    "decimate_s": dt.decimate_seconds, "solve_setup_s": dt.solve_seconds, "map_s": dt.map_seconds,
+                    "cleaning": dt.cleaning.as_dict()})
+    return out
+
+
+def motion_rows(shared: Path) -> list[dict]:
+    """Biharmonic against gradient (deformation) transfer onto the 26 k ICT head, with two sources:
+    468 farthest-point samples (no triangles: biharmonic only), and ICT sampled in the captured
+    face's 468-vertex topology (benchmarks/ict.py), the mesh a capture gives."""
+    from ict import canonical_correspondences
+
+    from facemorph.canonical import load_canonical_face
+    from facemorph.retarget.gradient import GradientTransfer
+    from facemorph.retarget.transfer import DeformationTransfer
+
+    d = ict_cached(shared)
+    rig = load_ict(shared)
+    names = [str(n) for n in d["names"]]
+    blinks = [names.index(b) for b in BLINKS]
+    fps = farthest_points(d["neutral"][:FACE_REGION], 468)
+    canon = canonical_correspondences(rig)
+    faces = load_canonical_face().faces
+    runs = {
+        "biharmonic, 468 farthest-point samples": lambda: DeformationTransfer(
+            d["neutral"], d["faces"], fps, d["neutral"][fps]).transfer(d["deltas"][:, fps]),
+        "biharmonic, the 468-vertex face topology": lambda: DeformationTransfer(
+            d["neutral"], d["faces"], canon, d["neutral"][canon]).transfer(d["deltas"][:, canon]),
+        "gradient (Sumner-Popovic), the 468-vertex face topology": lambda: GradientTransfer(
+            d["neutral"], d["faces"], canon, d["neutral"][canon], faces, np.arange(468)).transfer(
+            d["deltas"][:, canon]),
+    }
+    rows = []
+    for label, fn in runs.items():
+        t0 = time.perf_counter()
+        pred = fn()
+        seconds = time.perf_counter() - t0
+        e, r = errors(pred, d["deltas"])
+        rows.append({"method, source": label, "mean relative error": f"{100 * r.mean():.1f}%",
+                     "median": f"{100 * np.median(r):.1f}%", "blinks": f"{100 * r[blinks].mean():.1f}%",
+                     "mean error mm": round(float(e.mean()), 3), "s (53 shapes)": round(seconds, 2)})
+    return rows
+
+
+def run_child(levels: int, mode: str, proxy_size: int) -> dict:
+    proc = subprocess.run([sys.executable, __file__, "--child", str(levels), mode, str(proxy_size)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{mode} at level {levels} failed: {proc.stderr.strip()[-800:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--full-at", type=int, nargs="*", default=[1], help="subdivision levels also solved in full")
+    args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(int(args.child[0]), args.child[1], int(args.child[2]))))
+        return 0
+    shared = shared_or_skip()
+    if shared is None:
+        return 0
+    from facemorph.retarget.scan import PROXY_SIZE
+
+    ict_cached(shared)
+    configs = [(0, "full", 0)] + [(lv, "full", 0) for lv in args.full_at] + [(1, "proxy", PROXY_SIZE // 4),
+                                                                            (3, "proxy", PROXY_SIZE)]
+    results = [run_child(*c) for c in configs]
+    rows = [{"vertices": r["vertices"], "solve": r["mode"] + (f" ({r['proxy_vertices']} vertices)" if r["mode"] ==
+                                                               "proxy" else ""),
+             "wall s": round(r["seconds"], 1), "peak RSS GiB": round(r["peak_rss_gib"], 2),
+             "mean relative error": f"{100 * r['mean_relative']:.1f}%",
+             "blinks": f"{100 * r['blink_relative']:.1f}%", "mean error mm": round(r["mean_error_mm"], 3)}
+            for r in results]
+    print(table(rows, list(rows[0])))
+    big = results[-1]
+    print(f"\n1.7 M: prepare {big['prepare_s']:.1f} s, decimate {big['decimate_s']:.1f} s, solve set-up "
+          f"{big['solve_setup_s']:.1f} s, map back {big['map_s']:.1f} s; cleaning {big['cleaning']}")
+    motion = motion_rows(shared)
+    print("\nmotion transfer onto the ICT head (26,719 vertices), the same run:")
+    print(table(motion, list(motion[0])))
+    write_results("scan_transfer", {"rows": rows, "runs": results, "motion": motion})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

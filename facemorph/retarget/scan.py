@@ -1,0 +1,392 @@
+"""Dense transfer at scan scale: pymeshlab prepares the target, the solve runs on a proxy.
+
+Scans (photogrammetry, structured light) have 0.5-5 M vertices, duplicate vertices, holes, floating
+bits. The smoothness solve of :class:`.transfer.DeformationTransfer` grows faster than the mesh
+(a 1.7 M-vertex biharmonic system took 11 GiB), and it needs no such resolution: the field it
+interpolates is smooth. So:
+
+1. **Preparation** (:func:`prepare_target`, pymeshlab filters): merge close vertices
+   (``meshing_merge_close_vertices``), remove duplicate faces, zero-area faces and unreferenced
+   vertices (``meshing_remove_duplicate_faces``, ``meshing_remove_null_faces``,
+   ``meshing_remove_unreferenced_vertices``), repair non-manifold edges and vertices
+   (``meshing_repair_non_manifold_edges``, ``meshing_repair_non_manifold_vertices``). Small
+   disconnected pieces and holes are counted (``get_topological_measures``), never changed. The
+   :class:`CleaningReport` says what was found. The cleaned mesh only serves the solve: the output
+   keeps the file's vertices, count and order.
+2. **The proxy** (:func:`decimate_proxy`): above :data:`PROXY_VERTICES`, pymeshlab's quadric edge
+   collapse (``meshing_decimation_quadric_edge_collapse``) to :data:`PROXY_SIZE` vertices, boundaries
+   kept, and a per-vertex quality that makes collapses near the correspondences :data:`NEAR_WEIGHT`
+   times costlier (the face stays dense).
+3. **The solve** on the proxy (biharmonic, factorised once for all shapes), each correspondence on
+   the proxy vertex nearest its target vertex (same connected piece).
+4. **Back to every vertex** (:class:`ProxyMap`): each full-resolution vertex takes the barycentric
+   interpolation of the proxy's displacement at its closest point on the proxy, among the proxy
+   triangles of its own connected piece (an eyelid never reads the eyeball under it).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..meshio import inspect_mesh
+from ..validation import as_array, check_faces, check_vertices
+from .transfer import DeformationTransfer, TransferReport
+
+log = logging.getLogger(__name__)
+
+#: Targets with more vertices than this are solved on a proxy (below it, on the full mesh: a 110 k
+#: mesh factorises in seconds).
+PROXY_VERTICES = 200_000
+#: The proxy's size, vertices (about twice as many triangles): at 1.7 M, 50 k and 100 k give the same error
+#: (benchmarks/scan_transfer.py), and 50 k solves in half the time.
+PROXY_SIZE = 50_000
+#: Vertices closer than this many median correspondence spacings to a correspondence are the face:
+#: their collapses cost NEAR_WEIGHT times more, so the proxy stays dense there.
+NEAR_SPACINGS = 3.0
+NEAR_WEIGHT = 20.0
+#: ... and collapses at the correspondences' own vertices this much more: they stay where they are.
+KEEP_WEIGHT = 1e4
+#: Above this many vertices, the proxy is decimated in two halves at once (two cores).
+PARALLEL_VERTICES = 400_000
+#: Vertices closer than this share of the bounding-box diagonal are merged (percent, pymeshlab's unit).
+MERGE_PERCENT = 1e-4
+#: A connected piece with fewer than this share of the vertices is "small" (reported, not removed).
+SMALL_PIECE_SHARE = 0.01
+
+
+@dataclass(frozen=True)
+class CleaningReport:
+    """What :func:`prepare_target` found on the target (counts), and what the solve mesh is."""
+
+    vertices: int
+    faces: int
+    merged_vertices: int
+    duplicate_faces: int
+    zero_area_faces: int
+    unreferenced_vertices: int
+    non_manifold_edges: int
+    non_manifold_vertices: int
+    pieces: int
+    small_pieces: int
+    small_piece_vertices: int
+    holes: int
+    boundary_edges: int
+    solve_vertices: int
+    solve_faces: int
+    seconds: float
+
+    def lines(self) -> list[str]:
+        """The report, one finding a line."""
+        return [f"{self.vertices} vertices, {self.faces} triangles",
+                f"merged {self.merged_vertices} close vertices",
+                f"removed {self.duplicate_faces} duplicate and {self.zero_area_faces} zero-area faces, "
+                f"{self.unreferenced_vertices} unreferenced vertices (for the solve only)",
+                f"repaired {self.non_manifold_edges} non-manifold edges and {self.non_manifold_vertices} "
+                "non-manifold vertices",
+                f"{self.pieces} connected pieces, {self.small_pieces} small (under {SMALL_PIECE_SHARE:.0%} of the "
+                f"vertices; {self.small_piece_vertices} vertices in all; left as they are)",
+                f"{self.holes} holes and borders ({self.boundary_edges} boundary edges; left as they are)"]
+
+    def as_dict(self) -> dict[str, int | float]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def _meshset(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64] | None = None):
+    import pymeshlab as ml
+
+    ms = ml.MeshSet()
+    if quality is None:
+        ms.add_mesh(ml.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
+    else:
+        ms.add_mesh(ml.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32), v_scalar_array=quality))
+    return ms
+
+
+def _arrays(ms) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
+
+
+def pieces_of(n: int, faces: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n,) the connected piece of each vertex (a vertex on no face is a piece of its own)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    adj = coo_matrix((np.ones(3 * len(faces)), (faces.reshape(-1), np.roll(faces, 1, axis=1).reshape(-1))),
+                     shape=(n, n))
+    return connected_components(adj, directed=False)[1].astype(np.int64)
+
+
+def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64],
+                                                                  CleaningReport]:
+    """The solve mesh (V', F') of a target, cleaned with pymeshlab's filters, and the report.
+
+    The target itself is not changed; ``V'`` is a new vertex set (merged, unreferenced removed).
+    """
+    import pymeshlab as ml
+
+    t0 = time.perf_counter()
+    v = check_vertices("vertices", vertices)
+    f = check_faces("faces", faces, len(v))
+    ms = _meshset(v, f)
+    n0, m0 = ms.current_mesh().vertex_number(), ms.current_mesh().face_number()
+    ms.meshing_remove_null_faces()  # first: a face with a repeated index is zero-area, not a duplicate
+    m1 = ms.current_mesh().face_number()
+    ms.meshing_remove_duplicate_faces()
+    m2 = ms.current_mesh().face_number()
+    # what the file's own surface has (degenerate and repeated faces, which look non-manifold, gone):
+    # measured before merging, which may join pieces that only touch (an eyelid and its socket)
+    found = ms.get_topological_measures()
+    ms.meshing_merge_close_vertices(threshold=ml.PercentageValue(MERGE_PERCENT))
+    n1 = ms.current_mesh().vertex_number()
+    ms.meshing_remove_unreferenced_vertices()
+    n2 = ms.current_mesh().vertex_number()
+    nm_edges, nm_vertices = int(found["non_two_manifold_edges"]), int(found["non_two_manifold_vertices"])
+    if nm_edges or nm_vertices:  # a two-manifold mesh needs no repair (and the filters cost seconds)
+        ms.meshing_repair_non_manifold_edges()
+        ms.meshing_repair_non_manifold_vertices()
+        ms.meshing_remove_unreferenced_vertices()
+    # holes are counted on a two-manifold surface (pymeshlab gives -1 otherwise): after the repair then
+    holes = found if found["number_holes"] >= 0 else ms.get_topological_measures()
+    vs, fs = _arrays(ms)
+    n = len(vs)
+    label = pieces_of(n, fs)
+    pieces = int(label.max()) + 1 if n else 0
+    sizes = np.bincount(label, minlength=pieces)
+    small = sizes < SMALL_PIECE_SHARE * n
+    report = CleaningReport(
+        vertices=n0, faces=m0, merged_vertices=n0 - n1, duplicate_faces=m1 - m2, zero_area_faces=m0 - m1,
+        unreferenced_vertices=n1 - n2, non_manifold_edges=nm_edges, non_manifold_vertices=nm_vertices,
+        pieces=int(pieces), small_pieces=int(small.sum()), small_piece_vertices=int(sizes[small].sum()),
+        holes=max(int(holes["number_holes"]), 0), boundary_edges=int(holes["boundary_edges"]),
+        solve_vertices=n, solve_faces=len(fs), seconds=time.perf_counter() - t0)
+    log.info("target preparation: %s", "; ".join(report.lines()))
+    return vs, fs, report
+
+
+def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
+              target_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    ms = _meshset(vertices, faces, quality)
+    # autoclean drops the vertices the collapses left unreferenced
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=max(int(target_faces), 4), preserveboundary=True,
+                                                preservenormal=True, qualityweight=True, autoclean=True)
+    return _arrays(ms)
+
+
+def _submesh(vertices, faces, quality, mask):
+    sub = faces[mask]
+    used = np.unique(sub)
+    local = np.full(len(vertices), -1, np.int64)
+    local[used] = np.arange(len(used))
+    return vertices[used], local[sub], quality[used]
+
+
+def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep_near: NDArray[np.float64],
+                   size: int = PROXY_SIZE, workers: int = 2) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """A proxy of about ``size`` vertices by quadric edge collapse (pymeshlab), boundaries kept, dense
+    near the points ``keep_near`` (the correspondences' positions).
+
+    Above :data:`PARALLEL_VERTICES` and with ``workers`` >= 2, the mesh is cut in two along its
+    widest axis and the halves are decimated at once, one in a forked process: the cut is a boundary
+    of both, which the collapse keeps vertex for vertex, so the halves join again exactly.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from scipy.spatial import cKDTree
+
+    if size < 100:
+        raise ValueError(f"size: expected a proxy of >= 100 vertices, got {size}")
+    tree = cKDTree(keep_near)
+    spacing = float(np.median(tree.query(keep_near, k=2)[0][:, 1])) if len(keep_near) > 1 else 1.0
+    dist = tree.query(vertices)[0]
+    quality = np.where(dist < NEAR_SPACINGS * spacing, NEAR_WEIGHT, 1.0)
+    quality[dist <= 1e-12 * (1.0 + spacing)] = KEEP_WEIGHT  # the correspondences themselves stay put
+    target = 2 * size
+    if len(vertices) < PARALLEL_VERTICES or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return _decimate(vertices, faces, quality, target)
+    axis = int(np.argmax(np.ptp(vertices, axis=0)))
+    centre = vertices[faces].mean(axis=1)[:, axis]
+    first = centre < np.median(centre)
+    halves = [_submesh(vertices, faces, quality, m) for m in (first, ~first)]
+    shares = [m.sum() / len(faces) for m in (first, ~first)]
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        other = pool.submit(_decimate, *halves[1], target * shares[1])
+        mine = _decimate(*halves[0], target * shares[0])
+        theirs = other.result()
+    v = np.concatenate([mine[0], theirs[0]])
+    f = np.concatenate([mine[1], theirs[1] + len(mine[0])])
+    merged, inverse = np.unique(v, axis=0, return_inverse=True)  # the cut's vertices, in both halves
+    return merged, inverse.reshape(-1)[f]
+
+
+class ProxyMap:
+    """Each point's closest point on a proxy mesh, as barycentric weights of one proxy triangle, found
+    among the proxy triangles of the point's own connected piece.
+
+    Parameters
+    ----------
+    points : (n, 3) the full-resolution vertices; ``point_piece`` (n,) their piece labels.
+    proxy_vertices, proxy_faces : the proxy; ``proxy_piece`` (p,) the piece label of each proxy vertex.
+    """
+
+    def __init__(self, points: NDArray[np.float64], point_piece: NDArray[np.int64], proxy_vertices: NDArray[np.float64],
+                 proxy_faces: NDArray[np.int64], proxy_piece: NDArray[np.int64]) -> None:
+        import igl
+
+        n = len(points)
+        self.corner = np.zeros((n, 3), np.int64)
+        self.weight = np.zeros((n, 3))
+        self.distance = np.full(n, np.inf)
+        face_piece = proxy_piece[proxy_faces[:, 0]]
+        order = np.argsort(point_piece, kind="stable")
+        bounds = np.searchsorted(point_piece[order], np.unique(point_piece), side="left")
+        pieces = np.unique(point_piece)
+        for j, piece in enumerate(pieces):
+            idx = order[bounds[j] : bounds[j + 1] if j + 1 < len(bounds) else n]
+            fsel = proxy_faces[face_piece == piece]
+            if not len(fsel):  # the piece vanished in the proxy (a speck): the whole proxy
+                fsel = proxy_faces
+            d2, fi, c = igl.point_mesh_squared_distance(points[idx], proxy_vertices, fsel)
+            tri = fsel[np.asarray(fi, np.int64)]
+            a, b, cc = (np.ascontiguousarray(proxy_vertices[tri[:, i]]) for i in range(3))
+            w = igl.barycentric_coordinates(np.ascontiguousarray(c), a, b, cc)
+            self.corner[idx], self.weight[idx], self.distance[idx] = tri, w, np.sqrt(np.maximum(d2, 0))
+
+    def matrix(self, n_proxy: int):
+        """The (n, p) sparse interpolation matrix (three weights a row)."""
+        import scipy.sparse as sp
+
+        n = len(self.corner)
+        return sp.csr_matrix((self.weight.reshape(-1), self.corner.reshape(-1), np.arange(0, 3 * n + 1, 3)),
+                             shape=(n, n_proxy))
+
+    def apply(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(k, n, 3) the points' interpolation of per-proxy-vertex values (k, p, 3)."""
+        return gather(np.arange(len(self.corner)), self.corner, self.weight, values, len(self.corner))
+
+
+@functools.cache
+def _gather_kernel():
+    """out[i] = sum_c weight[i, c] * values[corner[i, c]], rows in parallel (numba, disk-cached)."""
+    import numba
+
+    if numba.config.THREADING_LAYER == "default":  # the TBB some wheels bring is too old for numba: quiet
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+
+    @numba.njit(parallel=True, cache=True, fastmath=False)
+    def gather(rows, corner, weight, values, out):  # pragma: no cover - compiled
+        width = values.shape[1]
+        for j in numba.prange(len(rows)):
+            i = rows[j]
+            a, b, c = corner[j, 0], corner[j, 1], corner[j, 2]
+            wa, wb, wc = weight[j, 0], weight[j, 1], weight[j, 2]
+            for col in range(width):
+                out[i, col] = wa * values[a, col] + wb * values[b, col] + wc * values[c, col]
+
+    return gather
+
+
+def gather(rows: NDArray[np.int64], corner: NDArray[np.int64], weight: NDArray[np.float64],
+           values: NDArray[np.float64], n_rows: int) -> NDArray[np.float64]:
+    """(k, n_rows, 3): rows ``rows`` the barycentric interpolation of per-proxy-vertex values (k, p, 3)
+    at ``corner`` with ``weight`` (len(rows), 3); the other rows zero. A (k, n, 3) view of an (n, k, 3)
+    array: no copy of the result, which is 2 GB for 53 shapes at 1.7 M vertices. Compiled, both cores:
+    3x faster than the sparse product here."""
+    k, p = values.shape[:2]
+    flat = np.ascontiguousarray(values.transpose(1, 0, 2)).reshape(p, 3 * k)
+    out = np.zeros((n_rows, 3 * k)) if len(rows) < n_rows else np.empty((n_rows, 3 * k))
+    _gather_kernel()(rows, corner, weight, flat, out)
+    return out.reshape(n_rows, k, 3).transpose(1, 0, 2)
+
+
+class ProxyTransfer:
+    """:class:`.transfer.DeformationTransfer` for scan-size targets: prepared, solved on a proxy, and
+    carried back to every vertex. Same arguments and :meth:`transfer` as ``DeformationTransfer``,
+    plus ``proxy_size``; ``report`` is the proxy solve's, ``cleaning`` the :class:`CleaningReport`."""
+
+    def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
+                 source_points: ArrayLike, proxy_size: int = PROXY_SIZE, **kwargs) -> None:
+        from scipy.spatial import cKDTree
+
+        t0 = time.perf_counter()
+        v = check_vertices("target_vertices", target_vertices)
+        f = check_faces("target_faces", target_faces, len(v))
+        idx = as_array("target_index", target_index, np.int64).reshape(-1)
+        if len(idx) < 3 or idx.min() < 0 or idx.max() >= len(v):
+            raise ValueError(f"target_index: expected at least 3 indices in [0, {len(v)}), got {len(idx)}")
+        self.n = len(v)
+        vs, fs, self.cleaning = prepare_target(v, f)
+        t1 = time.perf_counter()
+        # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
+        piece = pieces_of(len(vs), fs)
+        reached = np.unique(piece[cKDTree(vs).query(v[idx])[1]])
+        vs, fs, _ = _submesh(vs, fs, np.ones(len(vs)), np.isin(piece[fs[:, 0]], reached))
+        pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size) if len(vs) > proxy_size else (vs, fs)
+        self.decimate_seconds = time.perf_counter() - t1
+        self.proxy_vertices = len(pv)
+        # the pieces of the full mesh, and of the proxy by its nearest full-resolution vertex
+        rep = inspect_mesh(v, f)
+        self._rep = rep
+        full_piece = rep.component
+        proxy_piece = full_piece[cKDTree(v).query(pv)[1]]
+        # each correspondence on the nearest proxy vertex of its own piece
+        pidx = np.empty(len(idx), np.int64)
+        for piece in np.unique(full_piece[idx]):
+            sel = np.flatnonzero(full_piece[idx] == piece)
+            cand = np.flatnonzero(proxy_piece == piece)
+            if not len(cand):
+                cand = np.arange(len(pv))
+            pidx[sel] = cand[cKDTree(pv[cand]).query(v[idx[sel]])[1]]
+        self.snap_distance = np.linalg.norm(pv[pidx] - v[idx], axis=1)
+        t2 = time.perf_counter()
+        self._dt = DeformationTransfer(pv, pf, pidx, source_points, **kwargs)
+        self.solve_seconds = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        mapped = np.ones(self.n, bool)
+        mapped[rep.unreferenced] = False
+        mapped &= np.isin(full_piece, proxy_piece)
+        self._referenced = np.flatnonzero(mapped)
+        self._unreached = np.flatnonzero(~mapped)
+        self._far = kwargs.get("far", "still")
+        self._v = v
+        self._map = ProxyMap(v[self._referenced], full_piece[self._referenced], pv, pf, proxy_piece)
+        self.map_seconds = time.perf_counter() - t3
+        self.setup_seconds = time.perf_counter() - t0
+        rpt = self._dt.report
+        self.report = TransferReport(rep, rpt.n_constrained, rpt.n_far, rpt.n_free, rpt.scale, rpt.far_distance,
+                                     self.setup_seconds)
+        log.info("scan transfer: prepared in %.1f s, proxy of %d vertices in %.1f s, solve set up in %.1f s, "
+                 "mapped back in %.1f s; correspondences moved %.3g target units to the proxy (median)",
+                 self.cleaning.seconds, len(pv), self.decimate_seconds, self.solve_seconds, self.map_seconds,
+                 float(np.median(self.snap_distance)))
+
+    def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
+        """Target deltas (k, n, 3) for source deltas (k, c, 3) at the correspondences."""
+        z = self._dt.transfer(deltas)
+        out = gather(self._referenced, self._map.corner, self._map.weight, z, self.n)
+        if self._far == "rigid" and len(self._unreached):
+            out[:, self._unreached] = self._dt.rigid_at(deltas, self._v[self._unreached])
+        return out
+
+
+def make_transfer(target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
+                  source_points: ArrayLike, proxy: str | int = "auto", **kwargs):
+    """:class:`ProxyTransfer` when ``proxy`` is ``"auto"`` and the target has more than
+    :data:`PROXY_VERTICES` vertices, or when ``proxy`` is a proxy size; else the full
+    :class:`.transfer.DeformationTransfer` (``proxy="off"``)."""
+    n = len(np.asarray(target_vertices))
+    if not (proxy in ("auto", "off") or (isinstance(proxy, int) and proxy >= 100)):
+        raise ValueError(f"proxy: expected 'auto', 'off' or a proxy size >= 100 vertices, got {proxy!r}")
+    if proxy == "off" or (proxy == "auto" and n <= PROXY_VERTICES):
+        return DeformationTransfer(target_vertices, target_faces, target_index, source_points, **kwargs)
+    size = PROXY_SIZE if proxy == "auto" else int(proxy)
+    return ProxyTransfer(target_vertices, target_faces, target_index, source_points, proxy_size=size, **kwargs)

@@ -1,0 +1,146 @@
+"""A target mesh's surface texture: its UVs and image, read from an OBJ (with MTL) or a GLB/glTF, and
+carried onto a GLB export.
+
+UVs are per face corner (an OBJ's ``vt``; a GLB's per-vertex TEXCOORD_0 taken at each corner), in
+glTF's convention: origin at the image's top-left, v down (an OBJ's v, up from the bottom, is
+flipped). glTF has one UV per vertex, so a mesh with UV seams (one position, two UVs) is written with
+those vertices split (:func:`split_at_seams`): the GLB then has more vertices than the model, which
+keeps its own count and order; the log says so.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SurfaceTexture:
+    """``corner_uv`` (m, 3, 2) float64, the UV of every triangle corner (glTF convention), in the
+    mesh's triangle order; ``image`` (h, w, 3) uint8 RGB."""
+
+    corner_uv: NDArray[np.float64]
+    image: NDArray[np.uint8]
+
+
+def _read_image(path: Path) -> NDArray[np.uint8] | None:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _obj_texture(path: Path, n_faces: int) -> SurfaceTexture | None:
+    uv: list[list[float]] = []
+    corners: list[list[int]] = []
+    mtllib = None
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            if line.startswith("vt "):
+                uv.append([float(x) for x in line.split()[1:3]])
+            elif line.startswith("f "):
+                toks = [t.split("/") for t in line[2:].split()]
+                vt = [int(t[1]) if len(t) > 1 and t[1] else 0 for t in toks]
+                corners.extend([vt[0], vt[i], vt[i + 1]] for i in range(1, len(vt) - 1))  # as read_obj's fan
+            elif line.startswith("mtllib ") and mtllib is None:
+                mtllib = line.split(maxsplit=1)[1].strip()
+    if not uv or not corners or len(corners) != n_faces:
+        return None
+    c = np.asarray(corners, np.int64)
+    if (c == 0).any():
+        log.warning("%s: some faces have no texture coordinates; the texture is not carried", path)
+        return None
+    uv_arr = np.asarray(uv, np.float64)
+    c = np.where(c < 0, c + len(uv_arr), c - 1)
+    if c.min() < 0 or c.max() >= len(uv_arr):
+        raise ValueError(f"{path}: texture coordinate indices out of range for {len(uv_arr)} vt lines")
+    image = None
+    if mtllib is not None and (path.parent / mtllib).is_file():
+        for line in (path.parent / mtllib).read_text(errors="replace").splitlines():
+            if line.strip().startswith("map_Kd"):
+                image = _read_image(path.parent / line.split(maxsplit=1)[1].strip().split()[-1])
+                break
+    if image is None:
+        log.warning("%s: no readable texture image (mtllib %s, map_Kd); the texture is not carried", path, mtllib)
+        return None
+    corner_uv = uv_arr[c]
+    corner_uv[..., 1] = 1.0 - corner_uv[..., 1]  # OBJ's v goes up from the bottom; glTF's down from the top
+    return SurfaceTexture(corner_uv, image)
+
+
+def _gltf_texture(path: Path, vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> SurfaceTexture | None:
+    import cv2
+    import pygltflib as g
+
+    gltf = g.GLTF2().load(str(path))
+    prims = [p for m in gltf.meshes for p in m.primitives]
+    if len(prims) != 1 or prims[0].attributes.TEXCOORD_0 is None or prims[0].material is None:
+        if len(prims) > 1:
+            log.warning("%s: %d primitives; a texture is carried from single-primitive files only", path, len(prims))
+        return None
+    prim = prims[0]
+    pbr = gltf.materials[prim.material].pbrMetallicRoughness
+    if pbr is None or pbr.baseColorTexture is None:
+        return None
+    if gltf.binary_blob() is None:
+        gltf.convert_buffers(g.BufferFormat.BINARYBLOB)
+    blob = gltf.binary_blob()
+
+    def accessor(i: int, width: int) -> NDArray[np.float64]:
+        acc = gltf.accessors[i]
+        view = gltf.bufferViews[acc.bufferView]
+        if acc.componentType != g.FLOAT:
+            raise ValueError(f"{path}: texture coordinates stored as component type {acc.componentType}; "
+                             "expected float")
+        start = (view.byteOffset or 0) + (acc.byteOffset or 0)
+        stride = view.byteStride or 4 * width
+        raw = np.frombuffer(blob, np.uint8, stride * (acc.count - 1) + 4 * width, start)
+        rows = np.lib.stride_tricks.as_strided(raw, (acc.count, 4 * width), (stride, 1))
+        return np.ascontiguousarray(rows).view(np.float32).reshape(acc.count, width).astype(np.float64)
+
+    uv = accessor(prim.attributes.TEXCOORD_0, 2)
+    pos = accessor(prim.attributes.POSITION, 3)
+    if len(uv) != len(vertices) or not np.allclose(pos, vertices, atol=1e-5 * (1 + np.abs(vertices).max())):
+        log.warning("%s: the mesh read does not match the file's vertex order; the texture is not carried", path)
+        return None
+    image_ref = gltf.images[gltf.textures[pbr.baseColorTexture.index].source]
+    if image_ref.bufferView is not None:
+        view = gltf.bufferViews[image_ref.bufferView]
+        data = np.frombuffer(blob, np.uint8, view.byteLength, view.byteOffset or 0)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        image = None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    else:
+        image = _read_image(path.parent / image_ref.uri) if image_ref.uri else None
+    if image is None:
+        log.warning("%s: the base colour texture could not be decoded; the texture is not carried", path)
+        return None
+    return SurfaceTexture(uv[faces], image)
+
+
+def read_texture(path: str | Path, vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> SurfaceTexture | None:
+    """The texture of the mesh file ``path`` (whose ``vertices`` and ``faces`` :func:`.meshio.read_mesh`
+    gave), or None when it has none (or not one facemorph can carry: said in the log)."""
+    path = Path(path)
+    name = path.name.lower()
+    if name.endswith(".obj"):
+        return _obj_texture(path, len(faces))
+    if name.endswith((".glb", ".gltf")):
+        return _gltf_texture(path, vertices, faces)
+    return None
+
+
+def split_at_seams(faces: NDArray[np.int64], corner_uv: NDArray[np.float64],
+                   ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """One vertex per (vertex, UV) pair: ``source`` (n', ) the original vertex of each new one,
+    the new faces (m, 3) and the new per-vertex UVs (n', 2). A mesh without seams keeps its vertices
+    (``source`` is then ``arange(n)`` over the referenced ones, in order)."""
+    keys = np.concatenate([faces.reshape(-1, 1).astype(np.float64), corner_uv.reshape(-1, 2)], axis=1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    source = uniq[:, 0].astype(np.int64)
+    return source, inverse.reshape(-1, 3).astype(np.int64), uniq[:, 1:]

@@ -1,0 +1,254 @@
+"""Scan-scale transfer: pymeshlab's preparation report, the decimated proxy, the carry-back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facemorph.canonical import load_canonical_face
+from facemorph.retarget.scan import ProxyMap, ProxyTransfer, make_transfer, prepare_target
+from facemorph.retarget.transfer import DeformationTransfer
+from facemorph.synthetic import expression_fields
+
+#: The proxy's answer against the full solve on a subdivided face: mean error relative to the mean
+#: displacement (the benchmark's measure; 0.3 points at 110 k vertices there).
+PROXY_REL = 0.05
+
+
+@pytest.fixture(scope="module")
+def dense_face():
+    """The canonical face subdivided twice (midpoints: 7.3 k vertices; the originals keep indices)."""
+    import igl
+
+    face = load_canonical_face()
+    v, f = face.vertices, face.faces
+    for _ in range(2):
+        v, f = igl.upsample(v, f)[:2]
+    return face, np.asarray(v, np.float64), np.asarray(f, np.int64)
+
+
+def messy_mesh():
+    """The canonical face with one of each defect, and the counts a report must give."""
+    face = load_canonical_face()
+    v, f = face.vertices.copy(), face.faces.copy()
+    n = len(v)
+    extra_v, extra_f = [], []
+    # 1. a seam: vertex 0 duplicated, one of its faces re-pointed at the copy
+    extra_v.append(v[0])
+    uses0 = np.flatnonzero((f == 0).any(axis=1))[0]
+    f[uses0][f[uses0] == 0] = n
+    # 2. a duplicate face, 3. a zero-area face (a repeated index)
+    extra_f += [f[10].copy(), [f[20][0], f[20][0], f[20][1]]]
+    # 4. an unreferenced vertex
+    extra_v.append(v.mean(axis=0) + np.array([0, 0, 50.0]))
+    # 5. a small floating piece: one triangle far away
+    base = len(v) + len(extra_v)
+    extra_v += [[100.0, 0, 0], [101.0, 0, 0], [100.0, 1.0, 0]]
+    extra_f.append([base, base + 1, base + 2])
+    # 6. a non-manifold edge: a third triangle on the edge of face 30
+    extra_v.append(v[f[30]].mean(axis=0) + np.array([0, 0, 1.0]))
+    extra_f.append([f[30][0], f[30][1], base + 3])
+    v = np.vstack([v, np.asarray(extra_v, np.float64)])
+    f = np.vstack([f, np.asarray(extra_f, np.int64)])
+    return v, f
+
+
+def test_preparation_counts_every_defect_and_keeps_the_file_as_it_is():
+    v, f = messy_mesh()
+    v0, f0 = v.copy(), f.copy()
+    vs, fs, report = prepare_target(v, f)
+    assert report.vertices == len(v) and report.faces == len(f)
+    assert report.merged_vertices == 1
+    assert report.duplicate_faces == 1
+    assert report.zero_area_faces == 1
+    assert report.unreferenced_vertices == 1
+    assert report.non_manifold_edges == 1
+    assert report.small_pieces == 1 and report.small_piece_vertices == 3  # reported, not removed
+    assert report.holes >= 4  # the face's border, two eyes, the mouth (and the loose triangle's border)
+    assert report.solve_vertices == len(vs) and len(vs) < len(v) and len(fs) < len(f)
+    assert any("merged 1 close vertices" in line for line in report.lines())
+    # the caller's arrays are untouched: the cleaning serves the solve only
+    assert np.array_equal(v, v0) and np.array_equal(f, f0)
+
+
+def test_a_clean_mesh_reports_nothing_to_fix():
+    face = load_canonical_face()
+    _, _, report = prepare_target(face.vertices, face.faces)
+    assert (report.merged_vertices, report.duplicate_faces, report.zero_area_faces, report.unreferenced_vertices,
+            report.non_manifold_edges, report.non_manifold_vertices, report.small_pieces) == (0,) * 7
+    assert report.pieces == 1 and report.holes == 4 and report.solve_vertices == 468
+
+
+def test_transfer_onto_a_messy_target_keeps_its_vertex_count_and_order():
+    v, f = messy_mesh()
+    face = load_canonical_face()
+    idx = np.arange(468)
+    jaw = expression_fields()["jaw_open"]
+    dt = ProxyTransfer(v, f, idx, face.vertices, proxy_size=1000)  # no decimation: the cleaned mesh solves
+    # the floating triangle has no correspondence: it is not solved, and stays still
+    assert dt.proxy_vertices == dt.cleaning.solve_vertices - 3
+    out = dt.transfer(jaw[None])
+    assert out.shape == (1, len(v), 3)
+    # at the correspondences, the source's motion, in the file's vertex order
+    assert np.allclose(out[0, :468], jaw, atol=1e-6)
+    # the duplicated seam vertex moves with its twin
+    assert np.allclose(out[0, 468], out[0, 0], atol=1e-6)
+    assert np.array_equal(out[0, 470:473], np.zeros((3, 3)))
+    # ... or moves rigidly with the correspondences when asked
+    rigid = ProxyTransfer(v, f, idx, face.vertices, proxy_size=1000, far="rigid").transfer(jaw[None])
+    assert np.abs(rigid[0, 470:473]).max() > 0
+
+
+def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face):
+    face, v, f = dense_face
+    idx = np.arange(0, 468, 2)  # a sparse set of correspondences: the solve must interpolate
+    fields = expression_fields()
+    deltas = np.stack([fields[n] for n in ("jaw_open", "smile_left", "brow_raise")])
+    full = DeformationTransfer(v, f, idx, face.vertices[idx]).transfer(deltas[:, idx])
+    proxy = ProxyTransfer(v, f, idx, face.vertices[idx], proxy_size=1500)
+    assert proxy.proxy_vertices < 0.3 * len(v)
+    got = proxy.transfer(deltas[:, idx])
+    assert got.shape == full.shape
+    for j in range(len(deltas)):
+        err = np.linalg.norm(got[j] - full[j], axis=1).mean() / np.linalg.norm(full[j], axis=1).mean()
+        assert err < PROXY_REL, f"shape {j}: proxy off the full solve by {err:.1%}"
+    # the correspondences are proxy vertices: exact there
+    assert np.allclose(got[:, idx], deltas[:, idx], atol=1e-6)
+    assert np.all(proxy.snap_distance < 1e-9)
+
+
+def test_carry_back_is_exact_for_a_linear_field_and_stays_on_its_piece():
+    face = load_canonical_face()
+    v, f = face.vertices, face.faces
+    # two copies of the face, 1 mm apart: each point must read its own copy
+    v2 = np.vstack([v, v + np.array([0, 0, 0.1])])
+    f2 = np.vstack([f, f + len(v)])
+    piece = np.repeat([0, 1], len(v))
+    m = ProxyMap(v2 + 1e-4, piece, v2, f2, piece)
+    field = np.stack([np.vstack([v * 0.1, v * 0.1 + 5.0])])  # linear, and the copies differ by 5 cm
+    out = m.apply(field)
+    assert np.allclose(out, field + 1e-5, atol=1e-3)  # linear: barycentric interpolation is exact
+
+
+def test_make_transfer_picks_the_solve_and_validates():
+    face = load_canonical_face()
+    idx = np.arange(468)
+    assert isinstance(make_transfer(face.vertices, face.faces, idx, face.vertices), DeformationTransfer)
+    assert isinstance(make_transfer(face.vertices, face.faces, idx, face.vertices, proxy=200), ProxyTransfer)
+    with pytest.raises(ValueError, match="proxy: expected 'auto', 'off' or a proxy size"):
+        make_transfer(face.vertices, face.faces, idx, face.vertices, proxy="tiny")
+    with pytest.raises(ValueError, match="target_index: expected at least 3"):
+        ProxyTransfer(face.vertices, face.faces, [0, 1], face.vertices[:2])
+
+
+def test_gradient_transfer_onto_the_source_itself_gives_the_source_deltas():
+    from facemorph.retarget.gradient import GradientTransfer
+
+    face = load_canonical_face()
+    fields = expression_fields()
+    deltas = np.stack([fields[n] for n in ("jaw_open", "smile_left")])
+    idx = np.arange(0, 468, 4)  # few constraints: the gradients carry the rest
+    gt = GradientTransfer(face.vertices, face.faces, idx, face.vertices, face.faces, idx, far_distance=np.inf)
+    assert np.allclose(gt.transfer(deltas), deltas, atol=1e-8)
+
+
+def test_gradient_transfer_follows_a_rigid_motion_of_the_target():
+    from scipy.spatial.transform import Rotation
+
+    from facemorph.retarget.gradient import GradientTransfer
+
+    face = load_canonical_face()
+    jaw = expression_fields()["jaw_open"]
+    r = Rotation.from_euler("xyz", [0.3, -0.5, 1.1]).as_matrix()
+    target = face.vertices @ r.T + [3.0, -2.0, 7.0]
+    idx = np.arange(0, 468, 4)
+    gt = GradientTransfer(target, face.faces, idx, face.vertices, face.faces, idx, far_distance=np.inf)
+    assert np.allclose(gt.transfer(jaw[None])[0], jaw @ r.T, atol=1e-8)
+
+
+def test_gradient_transfer_validates():
+    from facemorph.retarget.gradient import GradientTransfer
+
+    face = load_canonical_face()
+    with pytest.raises(ValueError, match="expected as many"):
+        GradientTransfer(face.vertices, face.faces, [0, 1, 2], face.vertices, face.faces, [0, 1])
+    gt = GradientTransfer(face.vertices, face.faces, np.arange(10), face.vertices, face.faces, np.arange(10))
+    with pytest.raises(ValueError, match="on every source vertex"):
+        gt.transfer(np.zeros((1, 10, 3)))
+
+
+def _source_model(tmp_path):
+    from facemorph.blendshapes import BlendshapeModel
+
+    face = load_canonical_face()
+    fields = expression_fields()
+    names = ["jaw_open", "smile_left"]
+    deltas = np.stack([fields[n] for n in names])
+    model = BlendshapeModel(face.vertices, face.faces, np.ones((1, 468)), ["face"], deltas, names,
+                            np.zeros(2, np.int64))
+    path = model.save(tmp_path / "source.npz")
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("".join(f"{i},{i}\n" for i in range(0, 468, 3)))
+    return model, path, pairs
+
+
+def _texture_image() -> np.ndarray:
+    yy, xx = np.mgrid[0:64, 0:96]
+    return np.stack([xx * 2, yy * 4, np.full_like(xx, 128)], axis=2).astype(np.uint8)
+
+
+@pytest.mark.parametrize("kind", ["obj", "glb"])
+def test_a_textured_target_keeps_its_uvs_and_image_in_the_glb(tmp_path, kind):
+    textured_rig(tmp_path, kind)
+
+
+def textured_rig(tmp_path, kind: str):
+    """Transfer onto a textured target (an OBJ with a UV seam and an MTL, or a textured GLB) through
+    the command line; check the GLB it writes; return its path."""
+    import cv2
+
+    from facemorph.cli import main
+    from facemorph.export import read_glb, write_glb
+    from facemorph.export.material import textured
+    from tests.test_export import validate
+
+    _, source_path, pairs = _source_model(tmp_path)
+    face = load_canonical_face()
+    v, f = face.vertices, face.faces
+    uv = (v[:, :2] - v[:, :2].min(axis=0)) / np.ptp(v[:, :2], axis=0)
+    image = _texture_image()
+    if kind == "obj":
+        # an OBJ whose left half has its own UV island: a seam down the middle (two UVs per vertex there)
+        corner = uv[f].copy()
+        left = v[f][:, :, 0].mean(axis=1) < 0
+        corner[left] = corner[left] * 0.5
+        uvs, inverse = np.unique(corner.reshape(-1, 2), axis=0, return_inverse=True)
+        cv2.imwrite(str(tmp_path / "skin.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        (tmp_path / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+        lines = ["mtllib head.mtl", *(f"v {a} {b} {c}" for a, b, c in v),
+                 *(f"vt {a} {1 - b}" for a, b in uvs), "usemtl skin"]
+        corners = inverse.reshape(-1, 3) + 1
+        lines += [f"f {a + 1}/{ta} {b + 1}/{tb} {c + 1}/{tc}"
+                  for (a, b, c), (ta, tb, tc) in zip(f, corners, strict=True)]
+        target = tmp_path / "head.obj"
+        target.write_text("\n".join(lines) + "\n")
+        want_uv = corner
+    else:
+        from facemorph.blendshapes import BlendshapeModel
+
+        plain = BlendshapeModel(v, f, np.ones((1, 468)), ["face"])
+        target = write_glb(tmp_path / "head.glb", plain, material=textured(image, uv))
+        want_uv = uv[f]
+    out = tmp_path / "rig.glb"
+    assert main(["transfer", str(source_path), "--target", str(target), "--correspondences", str(pairs),
+                 "--units", "cm" if kind == "obj" else "m", "-o", str(tmp_path / "rig.npz"), "--glb", str(out)]) == 0
+    back = read_glb(out)
+    assert np.array_equal(back["texture"], image)
+    # every triangle corner keeps its UV (the GLB has a vertex per (vertex, UV) pair)
+    assert np.allclose(back["texcoords"][back["faces"]], want_uv, atol=1e-6)
+    assert len(back["neutral"]) == (len(np.unique(np.c_[f.reshape(-1), want_uv.reshape(-1, 2)], axis=0))
+                                    if kind == "obj" else 468)
+    assert back["deltas"].shape[0] == 2 and np.abs(back["deltas"][0]).max() > 0.1  # the jaw moved
+    report = validate(out)
+    assert report["numErrors"] == 0, report["messages"]
+    return out
