@@ -140,16 +140,18 @@ def expected_files(name: str, exports: Sequence[str]) -> list[str]:
     return [SESSION, *(FORMATS[f].format(name=name) for f in exports)]
 
 
-def finished_key(folder: Path, name: str, exports: Sequence[str]) -> str | None:
-    """The key recorded by a finished clip in ``folder`` (None when it is not finished)."""
+def finished_summary(folder: Path, name: str, exports: Sequence[str], key: str) -> dict[str, Any] | None:
+    """The summary of the finished clip in ``folder`` when its session records ``key`` and its exports
+    exist, else None (the clip is to be captured)."""
     from .session import Session
 
     if not all((folder / f).exists() for f in expected_files(name, exports)):
         return None
     try:
-        return Session.load(folder / SESSION).provenance.get("batch", {}).get("key")
+        session = Session.load(folder / SESSION)
     except (ValueError, OSError):
         return None
+    return session.summary() if session.provenance.get("batch", {}).get("key") == key else None
 
 
 # --- one clip (what a worker runs) -----------------------------------------------------------------
@@ -280,11 +282,9 @@ def run(inputs: Iterable[str | os.PathLike[str]], out: str | os.PathLike[str], s
     rows: dict[int, dict[str, Any]] = {}
     todo: list[tuple[int, str]] = []
     for i, (path, name) in enumerate(zip(paths, names, strict=True)):
-        key = input_key(path, settings, exports) if path.exists() else ""
-        if key and finished_key(out / name, name, exports) == key:
-            from .session import Session
-
-            s = Session.load(out / name / SESSION).summary()
+        key = input_key(path, settings, exports)
+        s = finished_summary(out / name, name, exports, key)
+        if s is not None:
             rows[i] = {"input": str(path), "status": "skipped", **{k: s[k] for k in COLUMNS[2:6]}, "seconds": 0.0,
                        "error": ""}
             if on_result:

@@ -383,18 +383,17 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     from . import batch
 
-    if args.stream or args.live:
-        raise UserError(f"--{'stream' if args.stream else 'live'}: a batch reads files as fast as it can and "
-                        "streams nothing")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers: expected >= 1, got {args.workers}")
     exports = [f.strip() for f in args.export.split(",") if f.strip()]
-    from .export.formats import FORMATS
-
-    bad = [f for f in exports if f not in FORMATS]
-    if bad:
-        raise UserError(f"--export: expected some of {','.join(FORMATS)}, got {','.join(bad)}")
     settings = _capture_settings(args)
+    try:  # the library's checks, said with the flags' names
+        batch.check_settings(settings, exports)
+    except ValueError as exc:
+        text = str(exc)
+        for field, flag in (("settings.stream", "--stream"), ("settings.live", "--live"), ("exports", "--export")):
+            text = text.replace(field + ":", flag + ":", 1) if text.startswith(field + ":") else text
+        raise UserError(text) from None
     paths = batch.collect_inputs(args.inputs)
     bar = _progress(len(paths), "batch")
     bar.unit = "clip"

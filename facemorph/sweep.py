@@ -185,13 +185,13 @@ def run(config: SweepConfig, out: str | Path, address: str | None = None, worker
         loads: dict[tuple, Any] = {}
         jobs = []
         for spec in config.inputs:
-            for i, settings in enumerate(config.runs):
+            for settings in config.runs:
                 cap = tuple(sorted((k, settings[k]) for k in CAPTURE_KEYS if k in settings))
                 if (spec, cap) not in loads:
                     loads[(spec, cap)] = remote_load.remote(spec, config.base, dict(cap))
-                jobs.append((spec, i, settings, remote_run.remote(loads[(spec, cap)], settings, config.held_out)))
+                jobs.append((spec, settings, remote_run.remote(loads[(spec, cap)], settings, config.held_out)))
         rows = []
-        for n, (spec, _, settings, ref) in enumerate(jobs):
+        for n, (spec, settings, ref) in enumerate(jobs):
             res = ray.get(ref)
             run_id = f"run{n:03d}"
             row = {"run": run_id, "input": spec, **{k: settings.get(k, "") for k in _setting_columns(config)},

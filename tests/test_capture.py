@@ -291,7 +291,9 @@ def test_capture_streams_vmc_to_a_loopback_receiver(demo_clip):
     server = ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     session = capture(path, None, max_frames=90, stream=f"vmc://127.0.0.1:{server.server_address[1]}")
-    time.sleep(0.5)
+    deadline = time.monotonic() + 60  # the datagrams are in flight: wait for them, not a fixed time
+    while len(applies) < session.provenance["stats"]["streamed"] and time.monotonic() < deadline:
+        time.sleep(0.02)
     server.shutdown()
     streamed = session.provenance["stats"]["streamed"]
     assert streamed > 0 and len(applies) == streamed  # every frame sent after calibration arrived

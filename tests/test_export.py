@@ -159,7 +159,7 @@ def test_vmc_stream_loopback_receives_every_frame_in_order():
         streamer.send(s.model.names, s.weights[i], s.pose[i])
         time.sleep(0.002)
     streamer.close()
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 60
     per_frame = len(s.model.names) + 2
     while time.monotonic() < deadline and len(got) < per_frame * len(frames):
         time.sleep(0.02)

@@ -196,9 +196,18 @@ def test_sigterm_during_transfer_writes_nothing_half(tmp_path):
     out = tmp_path / "out.npz"
     proc = subprocess.Popen([sys.executable, "-m", "facemorph.cli", "transfer", str(src), "--target", str(mesh),
                              "--auto", "-o", str(out)], stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
+    # signal once the transfer is under way (the registration is done, the solve starts): an event, not
+    # a fixed time, so that a cold machine still importing is never signalled before the handler is in
+    seen = []
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        seen.append(line)
+        if "registration (" in line or not line:
+            break
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    _, rest = proc.communicate(timeout=120)
+    err = "".join(seen) + rest
     if proc.returncode == 0:  # finished before the signal: then the output must be whole
         assert out.exists()
         return

@@ -45,21 +45,15 @@ def test_settings_round_trip_and_errors(tmp_path):
     save_settings(s, path)
     assert load_settings(path) == s
     assert load_settings(tmp_path / "missing.toml") == StudioSettings()
-    path.write_text("threshold_mm = 1.0\ncolour = 'red'\n")
-    with pytest.raises(ValueError, match="line 2: unknown key 'colour'"):
-        load_settings(path)
-    path.write_text("threshold_mm = 1.0\n\nauto_generate = 3\n")
-    with pytest.raises(ValueError, match="line 3: auto_generate must be bool"):
-        load_settings(path)
-    path.write_text("colour_map = 'rainbow'\n")
-    with pytest.raises(ValueError, match="line 1: colour_map must be one of"):
-        load_settings(path)
-    path.write_text("error_scale_mm = -1.0\n")
-    with pytest.raises(ValueError, match="error_scale_mm must be >= 0"):
-        load_settings(path)
-    path.write_text("threshold_mm = [\n")
-    with pytest.raises(ValueError, match="TOML syntax error"):
-        load_settings(path)
+    bad = {"threshold_mm = 1.0\ncolour = 'red'\n": "line 2: unknown key 'colour'",
+           "threshold_mm = 1.0\n\nauto_generate = 3\n": "line 3: auto_generate must be bool",
+           "colour_map = 'rainbow'\n": "line 1: colour_map must be one of",
+           "error_scale_mm = -1.0\n": "error_scale_mm must be >= 0",
+           "threshold_mm = [\n": "TOML syntax error"}
+    for text, message in bad.items():
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            load_settings(path)
 
 
 def _wait(pred, timeout: float = 60.0) -> None:

@@ -181,12 +181,13 @@ def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: 
     return _arrays(ms)
 
 
-def _submesh(vertices, faces, quality, mask):
+def _submesh(vertices, faces, mask, quality=None):
+    """The faces ``mask`` selects, on their own vertices (and those vertices' ``quality``)."""
     sub = faces[mask]
     used = np.unique(sub)
     local = np.full(len(vertices), -1, np.int64)
     local[used] = np.arange(len(used))
-    return vertices[used], local[sub], quality[used]
+    return (vertices[used], local[sub]) + (() if quality is None else (quality[used],))
 
 
 def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep_near: NDArray[np.float64],
@@ -216,7 +217,7 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     axis = int(np.argmax(np.ptp(vertices, axis=0)))
     centre = vertices[faces].mean(axis=1)[:, axis]
     first = centre < np.median(centre)
-    halves = [_submesh(vertices, faces, quality, m) for m in (first, ~first)]
+    halves = [_submesh(vertices, faces, m, quality) for m in (first, ~first)]
     shares = [m.sum() / len(faces) for m in (first, ~first)]
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
         other = pool.submit(_decimate, *halves[1], target * shares[1])
@@ -260,14 +261,6 @@ class ProxyMap:
             a, b, cc = (np.ascontiguousarray(proxy_vertices[tri[:, i]]) for i in range(3))
             w = igl.barycentric_coordinates(np.ascontiguousarray(c), a, b, cc)
             self.corner[idx], self.weight[idx], self.distance[idx] = tri, w, np.sqrt(np.maximum(d2, 0))
-
-    def matrix(self, n_proxy: int):
-        """The (n, p) sparse interpolation matrix (three weights a row)."""
-        import scipy.sparse as sp
-
-        n = len(self.corner)
-        return sp.csr_matrix((self.weight.reshape(-1), self.corner.reshape(-1), np.arange(0, 3 * n + 1, 3)),
-                             shape=(n, n_proxy))
 
     def apply(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
         """(k, n, 3) the points' interpolation of per-proxy-vertex values (k, p, 3)."""
@@ -329,7 +322,7 @@ class ProxyTransfer:
         # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
         piece = pieces_of(len(vs), fs)
         reached = np.unique(piece[cKDTree(vs).query(v[idx])[1]])
-        vs, fs, _ = _submesh(vs, fs, np.ones(len(vs)), np.isin(piece[fs[:, 0]], reached))
+        vs, fs = _submesh(vs, fs, np.isin(piece[fs[:, 0]], reached))
         pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size) if len(vs) > proxy_size else (vs, fs)
         self.decimate_seconds = time.perf_counter() - t1
         self.proxy_vertices = len(pv)

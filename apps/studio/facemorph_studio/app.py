@@ -161,24 +161,22 @@ class StudioWindow:
         r.add_child(self.auto)
 
         grid = gui.VGrid(2, 0.25 * em)
-        grid.add_child(gui.Label("Threshold (mm)"))
-        self.threshold = gui.Slider(gui.Slider.DOUBLE)
-        self.threshold.set_limits(0.2, 3.0)
-        self.threshold.double_value = self.settings.threshold_mm
-        self.threshold.set_on_value_changed(lambda v: self._command("threshold", float(v)))
-        grid.add_child(self.threshold)
-        grid.add_child(gui.Label("Filter cut-off (Hz)"))
-        self.filter = gui.Slider(gui.Slider.DOUBLE)
-        self.filter.set_limits(0.1, 5.0)
-        self.filter.double_value = self.settings.filter_min_cutoff
-        self.filter.set_on_value_changed(lambda v: self._command("filter", float(v)))
-        grid.add_child(self.filter)
-        grid.add_child(gui.Label("Error scale (mm)"))
-        self.scale = gui.Slider(gui.Slider.DOUBLE)
-        self.scale.set_limits(0.0, 10.0)
-        self.scale.double_value = self.settings.error_scale_mm
-        self.scale.set_on_value_changed(lambda v: self._set_setting("error_scale_mm", float(v)))
-        grid.add_child(self.scale)
+        def slider(label: str, lo: float, hi: float, value: float, on_change):
+            """A labelled DOUBLE slider in the grid, calling ``on_change(float)``."""
+            grid.add_child(gui.Label(label))
+            widget = gui.Slider(gui.Slider.DOUBLE)
+            widget.set_limits(lo, hi)
+            widget.double_value = value
+            widget.set_on_value_changed(lambda v: on_change(float(v)))
+            grid.add_child(widget)
+            return widget
+
+        self.threshold = slider("Threshold (mm)", 0.2, 3.0, self.settings.threshold_mm,
+                                lambda v: self._command("threshold", v))
+        self.filter = slider("Filter cut-off (Hz)", 0.1, 5.0, self.settings.filter_min_cutoff,
+                             lambda v: self._command("filter", v))
+        self.scale = slider("Error scale (mm)", 0.0, 10.0, self.settings.error_scale_mm,
+                            lambda v: self._set_setting("error_scale_mm", v))
         grid.add_child(gui.Label("Colours"))
         self.colours = gui.Combobox()
         from facemorph.render import COLOUR_MAPS
