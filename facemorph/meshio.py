@@ -158,6 +158,21 @@ def guess_units(vertices: NDArray[np.float64]) -> tuple[float, str]:
     return diag, "unknown"
 
 
+def first_of_equal_rows(key: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n,) for each row of ``key`` (n, d) the first row equal to it (itself when unique).
+
+    What ``np.unique(key, axis=0, return_index=True, return_inverse=True)`` gives, by a stable
+    lexicographic sort of the columns: 4x faster at 1.7 M rows.
+    """
+    order = np.lexsort(key.T[::-1])  # stable: equal rows keep their order, the first comes first
+    ordered = key[order]
+    starts = np.ones(len(key), bool)
+    starts[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    first = np.empty(len(key), np.int64)
+    first[order] = order[starts][np.cumsum(starts) - 1]
+    return first
+
+
 def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> MeshReport:
     """Find duplicate and unreferenced vertices, degenerate faces and components; changes nothing."""
     from scipy.sparse import coo_matrix
@@ -169,9 +184,7 @@ def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> Mes
     diag, units = guess_units(v)
     # duplicates: same position to well below any modelling precision (relative to the mesh size)
     scale = max(diag, LENGTH_EPS_CM)
-    key = np.round(v / (scale * DUPLICATE_REL)).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    representative = first[inverse.reshape(-1)].astype(np.int64)
+    representative = first_of_equal_rows(np.round(v / (scale * DUPLICATE_REL)).astype(np.int64))
     fr = representative[f]
     repeated = (fr[:, 0] == fr[:, 1]) | (fr[:, 1] == fr[:, 2]) | (fr[:, 0] == fr[:, 2])
     area2 = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
@@ -181,10 +194,11 @@ def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> Mes
     used = used[representative]
     unreferenced = np.flatnonzero(~used)
     g = fr[good]
-    rows = np.concatenate([g[:, 0], g[:, 1], g[:, 2], np.arange(n)])
-    cols = np.concatenate([g[:, 1], g[:, 2], g[:, 0], representative])
+    # two edges of a triangle already join its three corners
+    rows = np.concatenate([g[:, 0], g[:, 1], np.arange(n)])
+    cols = np.concatenate([g[:, 1], g[:, 2], representative])
     adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     _n_comp, labels = connected_components(adj, directed=False)
     # count components among referenced vertices only (each stray vertex is its own "component")
-    n_surface = len(np.unique(labels[used])) if used.any() else 0
+    n_surface = int(np.count_nonzero(np.bincount(labels[used]))) if used.any() else 0
     return MeshReport(n, len(f), representative, good, unreferenced, labels.astype(np.int64), n_surface, diag, units)

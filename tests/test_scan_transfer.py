@@ -252,3 +252,44 @@ def textured_rig(tmp_path, kind: str):
     report = validate(out)
     assert report["numErrors"] == 0, report["messages"]
     return out
+
+
+def test_first_of_equal_rows_is_what_numpy_unique_gives():
+    from facemorph.meshio import first_of_equal_rows
+
+    key = np.random.default_rng(3).integers(0, 4, size=(500, 3))  # 64 possible rows: many repeats
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    assert np.array_equal(first_of_equal_rows(key), first[inverse.reshape(-1)])
+    assert np.array_equal(first_of_equal_rows(np.arange(12).reshape(4, 3)), np.arange(4))
+
+
+def test_ordinary_pages_restores_numpy_setting():
+    from facemorph import memory
+
+    setter = memory._setter()
+    if setter is None:
+        pytest.skip("this NumPy has no huge-page setting")
+    before = setter(True)
+    try:
+        with memory.ordinary_pages():
+            assert setter(False) is False  # off inside the block
+        assert setter(True) is True  # on again after it
+    finally:
+        setter(before)
+
+
+def test_the_halves_decimated_at_once_join_into_one_surface(dense_face, monkeypatch):
+    from scipy.spatial import cKDTree
+
+    from facemorph.retarget import scan
+
+    _face, v, f = dense_face
+    idx = np.arange(0, 468, 2)
+    monkeypatch.setattr(scan, "PARALLEL_VERTICES", 1000)  # the two-process path on a small mesh
+    pv, pf = scan.decimate_proxy(v, f, v[idx], 1500)
+    assert 0.7 * 1500 < len(pv) < 1.3 * 1500
+    # joined at the cut: one connected surface, no vertex twice, every correspondence kept exactly
+    assert scan.pieces_of(len(pv), pf).max() == 0
+    assert len(np.unique(pv, axis=0)) == len(pv)
+    assert np.unique(pf).size == len(pv)
+    assert np.all(cKDTree(pv).query(v[idx])[0] < 1e-9)

@@ -22,6 +22,11 @@ interpolates is smooth. So:
 4. **Back to every vertex** (:class:`ProxyMap`): each full-resolution vertex takes the barycentric
    interpolation of the proxy's displacement at its closest point on the proxy, among the proxy
    triangles of its own connected piece (an eyelid never reads the eyeball under it).
+
+Both cores stay busy: pymeshlab's filters and libigl's queries let go of the GIL, so the full mesh's
+inspection runs on a thread beside the preparation, the topology count on a copy beside the merge, the
+carry-back map beside the factorisation, and the two halves of the decimation in two processes. Large
+NumPy arrays get ordinary pages (:func:`facemorph.memory.ordinary_pages`).
 """
 
 from __future__ import annotations
@@ -29,11 +34,13 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..memory import ordinary_pages
 from ..meshio import inspect_mesh
 from ..validation import as_array, check_faces, check_vertices
 from .transfer import DeformationTransfer, TransferReport
@@ -143,12 +150,18 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
     ms.meshing_remove_duplicate_faces()
     m2 = ms.current_mesh().face_number()
     # what the file's own surface has (degenerate and repeated faces, which look non-manifold, gone):
-    # measured before merging, which may join pieces that only touch (an eyelid and its socket)
-    found = ms.get_topological_measures()
-    ms.meshing_merge_close_vertices(threshold=ml.PercentageValue(MERGE_PERCENT))
-    n1 = ms.current_mesh().vertex_number()
-    ms.meshing_remove_unreferenced_vertices()
-    n2 = ms.current_mesh().vertex_number()
+    # measured before merging, which may join pieces that only touch (an eyelid and its socket), on a
+    # copy and a thread (pymeshlab's filters let go of the GIL) while this one is merged
+    measured = ml.MeshSet()
+    measured.add_mesh(ms.current_mesh())
+    with ThreadPoolExecutor(1) as pool:
+        measuring = pool.submit(measured.get_topological_measures)
+        ms.meshing_merge_close_vertices(threshold=ml.PercentageValue(MERGE_PERCENT))
+        n1 = ms.current_mesh().vertex_number()
+        ms.meshing_remove_unreferenced_vertices()
+        n2 = ms.current_mesh().vertex_number()
+        found = measuring.result()
+    del measured
     nm_edges, nm_vertices = int(found["non_two_manifold_edges"]), int(found["non_two_manifold_vertices"])
     if nm_edges or nm_vertices:  # a two-manifold mesh needs no repair (and the filters cost seconds)
         ms.meshing_repair_non_manifold_edges()
@@ -179,6 +192,16 @@ def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: 
     ms.meshing_decimation_quadric_edge_collapse(targetfacenum=max(int(target_faces), 4), preserveboundary=True,
                                                 preservenormal=True, qualityweight=True, autoclean=True)
     return _arrays(ms)
+
+
+#: What the forked half of :func:`decimate_proxy` decimates (set only while it runs).
+_HALVES = None
+
+
+def _decimate_half(first: bool) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    vertices, faces, quality, mask, target = _HALVES
+    mask = mask if first else ~mask
+    return _decimate(*_submesh(vertices, faces, mask, quality), target * mask.sum() / len(faces))
 
 
 def _submesh(vertices, faces, mask, quality=None):
@@ -215,14 +238,19 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     if len(vertices) < PARALLEL_VERTICES or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
         return _decimate(vertices, faces, quality, target)
     axis = int(np.argmax(np.ptp(vertices, axis=0)))
-    centre = vertices[faces].mean(axis=1)[:, axis]
+    centre = vertices[:, axis][faces].mean(axis=1)
     first = centre < np.median(centre)
-    halves = [_submesh(vertices, faces, m, quality) for m in (first, ~first)]
-    shares = [m.sum() / len(faces) for m in (first, ~first)]
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
-        other = pool.submit(_decimate, *halves[1], target * shares[1])
-        mine = _decimate(*halves[0], target * shares[0])
-        theirs = other.result()
+    global _HALVES
+    # the forked process reads the mesh from its copy of this process's memory (nothing pickled) and
+    # cuts its half out itself, while this one cuts the other
+    _HALVES = (vertices, faces, quality, first, target)
+    try:
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+            other = pool.submit(_decimate_half, False)
+            mine = _decimate_half(True)
+            theirs = other.result()
+    finally:
+        _HALVES = None
     v = np.concatenate([mine[0], theirs[0]])
     f = np.concatenate([mine[1], theirs[1] + len(mine[0])])
     merged, inverse = np.unique(v, axis=0, return_inverse=True)  # the cut's vertices, in both halves
@@ -301,6 +329,19 @@ def gather(rows: NDArray[np.int64], corner: NDArray[np.int64], weight: NDArray[n
     return out.reshape(n_rows, k, 3).transpose(1, 0, 2)
 
 
+def _tree(points: NDArray[np.float64]):
+    """A KD-tree for a few nearest-point queries: unbalanced and loose, it builds 3x faster."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def _full_resolution(vertices: NDArray[np.float64], faces: NDArray[np.int64]):
+    """The full mesh's :class:`~facemorph.meshio.MeshReport` and KD-tree; the carry-back kernel loaded."""
+    _gather_kernel()
+    return inspect_mesh(vertices, faces), _tree(vertices)
+
+
 class ProxyTransfer:
     """:class:`.transfer.DeformationTransfer` for scan-size targets: prepared, solved on a proxy, and
     carried back to every vertex. Same arguments and :meth:`transfer` as ``DeformationTransfer``,
@@ -308,29 +349,37 @@ class ProxyTransfer:
 
     def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
                  source_points: ArrayLike, proxy_size: int = PROXY_SIZE, **kwargs) -> None:
-        from scipy.spatial import cKDTree
-
-        t0 = time.perf_counter()
         v = check_vertices("target_vertices", target_vertices)
         f = check_faces("target_faces", target_faces, len(v))
         idx = as_array("target_index", target_index, np.int64).reshape(-1)
         if len(idx) < 3 or idx.min() < 0 or idx.max() >= len(v):
             raise ValueError(f"target_index: expected at least 3 indices in [0, {len(v)}), got {len(idx)}")
+        with ordinary_pages():
+            self._set_up(v, f, idx, source_points, proxy_size, kwargs)
+
+    def _set_up(self, v, f, idx, source_points, proxy_size, kwargs) -> None:
+        from scipy.spatial import cKDTree
+
+        t0 = time.perf_counter()
         self.n = len(v)
-        vs, fs, self.cleaning = prepare_target(v, f)
-        t1 = time.perf_counter()
-        # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
-        piece = pieces_of(len(vs), fs)
-        reached = np.unique(piece[cKDTree(vs).query(v[idx])[1]])
-        vs, fs = _submesh(vs, fs, np.isin(piece[fs[:, 0]], reached))
+        # the full mesh's own pieces and search tree are needed only after the decimation: a thread
+        # builds them (and loads the compiled carry-back) while pymeshlab prepares the target
+        with ThreadPoolExecutor(1) as pool:
+            full = pool.submit(_full_resolution, v, f)
+            vs, fs, self.cleaning = prepare_target(v, f)
+            t1 = time.perf_counter()
+            # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
+            piece = pieces_of(len(vs), fs)
+            reached = np.unique(piece[_tree(vs).query(v[idx])[1]])
+            vs, fs = _submesh(vs, fs, np.isin(piece[fs[:, 0]], reached))
+            rep, tree = full.result()  # before the decimation, which takes both cores
         pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size) if len(vs) > proxy_size else (vs, fs)
         self.decimate_seconds = time.perf_counter() - t1
         self.proxy_vertices = len(pv)
         # the pieces of the full mesh, and of the proxy by its nearest full-resolution vertex
-        rep = inspect_mesh(v, f)
         self._rep = rep
         full_piece = rep.component
-        proxy_piece = full_piece[cKDTree(v).query(pv)[1]]
+        proxy_piece = full_piece[tree.query(pv)[1]]
         # each correspondence on the nearest proxy vertex of its own piece
         pidx = np.empty(len(idx), np.int64)
         for piece in np.unique(full_piece[idx]):
@@ -341,9 +390,6 @@ class ProxyTransfer:
             pidx[sel] = cand[cKDTree(pv[cand]).query(v[idx[sel]])[1]]
         self.snap_distance = np.linalg.norm(pv[pidx] - v[idx], axis=1)
         t2 = time.perf_counter()
-        self._dt = DeformationTransfer(pv, pf, pidx, source_points, **kwargs)
-        self.solve_seconds = time.perf_counter() - t2
-        t3 = time.perf_counter()
         mapped = np.ones(self.n, bool)
         mapped[rep.unreferenced] = False
         mapped &= np.isin(full_piece, proxy_piece)
@@ -351,8 +397,13 @@ class ProxyTransfer:
         self._unreached = np.flatnonzero(~mapped)
         self._far = kwargs.get("far", "still")
         self._v = v
-        self._map = ProxyMap(v[self._referenced], full_piece[self._referenced], pv, pf, proxy_piece)
-        self.map_seconds = time.perf_counter() - t3
+        # the carry-back map on a thread while the solve is factorised (libigl lets go of the GIL)
+        with ThreadPoolExecutor(1) as pool:
+            mapping = pool.submit(ProxyMap, v[self._referenced], full_piece[self._referenced], pv, pf, proxy_piece)
+            self._dt = DeformationTransfer(pv, pf, pidx, source_points, **kwargs)
+            self.solve_seconds = time.perf_counter() - t2
+            self._map = mapping.result()
+        self.map_seconds = time.perf_counter() - t2
         self.setup_seconds = time.perf_counter() - t0
         rpt = self._dt.report
         self.report = TransferReport(rep, rpt.n_constrained, rpt.n_far, rpt.n_free, rpt.scale, rpt.far_distance,
@@ -364,10 +415,11 @@ class ProxyTransfer:
 
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3) for source deltas (k, c, 3) at the correspondences."""
-        z = self._dt.transfer(deltas)
-        out = gather(self._referenced, self._map.corner, self._map.weight, z, self.n)
-        if self._far == "rigid" and len(self._unreached):
-            out[:, self._unreached] = self._dt.rigid_at(deltas, self._v[self._unreached])
+        with ordinary_pages():
+            z = self._dt.transfer(deltas)
+            out = gather(self._referenced, self._map.corner, self._map.weight, z, self.n)
+            if self._far == "rigid" and len(self._unreached):
+                out[:, self._unreached] = self._dt.rigid_at(deltas, self._v[self._unreached])
         return out
 
 
