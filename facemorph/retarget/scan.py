@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -194,8 +195,9 @@ def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: 
     return _arrays(ms)
 
 
-#: What the forked half of :func:`decimate_proxy` decimates (set only while it runs).
+#: What the forked half of :func:`decimate_proxy` decimates (set only while it runs, one at a time).
 _HALVES = None
+_HALVES_LOCK = threading.Lock()
 
 
 def _decimate_half(first: bool) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -243,14 +245,15 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     global _HALVES
     # the forked process reads the mesh from its copy of this process's memory (nothing pickled) and
     # cuts its half out itself, while this one cuts the other
-    _HALVES = (vertices, faces, quality, first, target)
-    try:
-        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
-            other = pool.submit(_decimate_half, False)
-            mine = _decimate_half(True)
-            theirs = other.result()
-    finally:
-        _HALVES = None
+    with _HALVES_LOCK:
+        _HALVES = (vertices, faces, quality, first, target)
+        try:
+            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+                other = pool.submit(_decimate_half, False)
+                mine = _decimate_half(True)
+                theirs = other.result()
+        finally:
+            _HALVES = None
     v = np.concatenate([mine[0], theirs[0]])
     f = np.concatenate([mine[1], theirs[1] + len(mine[0])])
     merged, inverse = np.unique(v, axis=0, return_inverse=True)  # the cut's vertices, in both halves
