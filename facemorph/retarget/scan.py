@@ -350,20 +350,17 @@ class ProxyTransfer:
     carried back to every vertex. Same arguments and :meth:`transfer` as ``DeformationTransfer``,
     plus ``proxy_size``; ``report`` is the proxy solve's, ``cleaning`` the :class:`CleaningReport`."""
 
+    @ordinary_pages()
     def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
                  source_points: ArrayLike, proxy_size: int = PROXY_SIZE, **kwargs) -> None:
+        from scipy.spatial import cKDTree
+
+        t0 = time.perf_counter()
         v = check_vertices("target_vertices", target_vertices)
         f = check_faces("target_faces", target_faces, len(v))
         idx = as_array("target_index", target_index, np.int64).reshape(-1)
         if len(idx) < 3 or idx.min() < 0 or idx.max() >= len(v):
             raise ValueError(f"target_index: expected at least 3 indices in [0, {len(v)}), got {len(idx)}")
-        with ordinary_pages():
-            self._set_up(v, f, idx, source_points, proxy_size, kwargs)
-
-    def _set_up(self, v, f, idx, source_points, proxy_size, kwargs) -> None:
-        from scipy.spatial import cKDTree
-
-        t0 = time.perf_counter()
         self.n = len(v)
         # the full mesh's own pieces and search tree are needed only after the decimation: a thread
         # builds them (and loads the compiled carry-back) while pymeshlab prepares the target
@@ -416,13 +413,13 @@ class ProxyTransfer:
                  self.cleaning.seconds, len(pv), self.decimate_seconds, self.solve_seconds, self.map_seconds,
                  float(np.median(self.snap_distance)))
 
+    @ordinary_pages()
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3) for source deltas (k, c, 3) at the correspondences."""
-        with ordinary_pages():
-            z = self._dt.transfer(deltas)
-            out = gather(self._referenced, self._map.corner, self._map.weight, z, self.n)
-            if self._far == "rigid" and len(self._unreached):
-                out[:, self._unreached] = self._dt.rigid_at(deltas, self._v[self._unreached])
+        z = self._dt.transfer(deltas)
+        out = gather(self._referenced, self._map.corner, self._map.weight, z, self.n)
+        if self._far == "rigid" and len(self._unreached):
+            out[:, self._unreached] = self._dt.rigid_at(deltas, self._v[self._unreached])
         return out
 
 

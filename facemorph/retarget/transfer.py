@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..memory import ordinary_pages
 from ..meshio import MeshReport, inspect_mesh
 from ..procrustes import weighted_similarity
 from ..validation import as_array, check_faces, check_vertices
@@ -87,6 +88,7 @@ class DeformationTransfer:
         Default ``FAR_SPACINGS`` x the median spacing of the correspondences; ``inf`` turns it off.
     """
 
+    @ordinary_pages()
     def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
                  source_points: ArrayLike, order: int = 2, far: str = "still",
                  far_distance: float | None = None) -> None:
@@ -175,6 +177,7 @@ class DeformationTransfer:
         log.info("transfer: %s; %d constrained, %d far, %d free nodes; factorised in %.2f s", rep.summary(),
                  len(cnodes), len(far_nodes), self.report.n_free, self.report.factor_seconds)
 
+    @ordinary_pages()
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, c, 3) at the correspondences."""
         import igl
