@@ -139,6 +139,11 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
 
     The target itself is not changed; ``V'`` is a new vertex set (merged, unreferenced removed).
     """
+    return _prepare(vertices, faces)[:3]
+
+
+def _prepare(vertices: ArrayLike, faces: ArrayLike):
+    """:func:`prepare_target`, and the connected piece of each solve-mesh vertex (n',)."""
     import pymeshlab as ml
 
     t0 = time.perf_counter()
@@ -152,7 +157,8 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
     m2 = ms.current_mesh().face_number()
     # what the file's own surface has (degenerate and repeated faces, which look non-manifold, gone):
     # measured before merging, which may join pieces that only touch (an eyelid and its socket), on a
-    # copy and a thread (pymeshlab's filters let go of the GIL) while this one is merged
+    # copy and a thread (pymeshlab's filters let go of the GIL) while this one is merged; a copy is
+    # faster than a second mesh set made from the arrays
     measured = ml.MeshSet()
     measured.add_mesh(ms.current_mesh())
     with ThreadPoolExecutor(1) as pool:
@@ -183,7 +189,7 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
         holes=max(int(holes["number_holes"]), 0), boundary_edges=int(holes["boundary_edges"]),
         solve_vertices=n, solve_faces=len(fs), seconds=time.perf_counter() - t0)
     log.info("target preparation: %s", "; ".join(report.lines()))
-    return vs, fs, report
+    return vs, fs, report, label
 
 
 def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
@@ -201,24 +207,39 @@ _HALVES_LOCK = threading.Lock()
 
 
 def _decimate_half(first: bool) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    vertices, faces, quality, mask, target = _HALVES
+    vertices, faces, keep_near, mask, target = _HALVES
     mask = mask if first else ~mask
-    return _decimate(*_submesh(vertices, faces, mask, quality), target * mask.sum() / len(faces))
+    v, f = _submesh(vertices, faces, mask)
+    return _decimate(v, f, _quality(v, keep_near), target * mask.sum() / len(faces))
 
 
-def _submesh(vertices, faces, mask, quality=None):
-    """The faces ``mask`` selects, on their own vertices (and those vertices' ``quality``)."""
+def _quality(vertices: NDArray[np.float64], keep_near: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(n,) the collapse weight of each vertex: NEAR_WEIGHT near the points ``keep_near``, KEEP_WEIGHT on them."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(keep_near)
+    spacing = float(np.median(tree.query(keep_near, k=2)[0][:, 1])) if len(keep_near) > 1 else 1.0
+    dist = tree.query(vertices)[0]
+    quality = np.where(dist < NEAR_SPACINGS * spacing, NEAR_WEIGHT, 1.0)
+    quality[dist <= 1e-12 * (1.0 + spacing)] = KEEP_WEIGHT  # the correspondences themselves stay put
+    return quality
+
+
+def _submesh(vertices, faces, mask):
+    """The faces ``mask`` selects, on their own vertices (in their order)."""
     sub = faces[mask]
-    used = np.unique(sub)
+    marked = np.zeros(len(vertices), bool)
+    marked[sub.reshape(-1)] = True
+    used = np.flatnonzero(marked)
     local = np.full(len(vertices), -1, np.int64)
     local[used] = np.arange(len(used))
-    return (vertices[used], local[sub]) + (() if quality is None else (quality[used],))
+    return vertices[used], local[sub]
 
 
 def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep_near: NDArray[np.float64],
                    size: int = PROXY_SIZE, workers: int = 2) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """A proxy of about ``size`` vertices by quadric edge collapse (pymeshlab), boundaries kept, dense
-    near the points ``keep_near`` (the correspondences' positions).
+    near the points ``keep_near`` (the correspondences' positions). Vertices no face uses are left out.
 
     Above :data:`PARALLEL_VERTICES` and with ``workers`` >= 2, the mesh is cut in two along its
     widest axis and the halves are decimated at once, one in a forked process: the cut is a boundary
@@ -227,18 +248,12 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from scipy.spatial import cKDTree
-
     if size < 100:
         raise ValueError(f"size: expected a proxy of >= 100 vertices, got {size}")
-    tree = cKDTree(keep_near)
-    spacing = float(np.median(tree.query(keep_near, k=2)[0][:, 1])) if len(keep_near) > 1 else 1.0
-    dist = tree.query(vertices)[0]
-    quality = np.where(dist < NEAR_SPACINGS * spacing, NEAR_WEIGHT, 1.0)
-    quality[dist <= 1e-12 * (1.0 + spacing)] = KEEP_WEIGHT  # the correspondences themselves stay put
     target = 2 * size
-    if len(vertices) < PARALLEL_VERTICES or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        return _decimate(vertices, faces, quality, target)
+    if len(faces) < 2 * PARALLEL_VERTICES or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        v, f = _submesh(vertices, faces, np.ones(len(faces), bool))
+        return _decimate(v, f, _quality(v, keep_near), target)
     axis = int(np.argmax(np.ptp(vertices, axis=0)))
     centre = vertices[:, axis][faces].mean(axis=1)
     first = centre < np.median(centre)
@@ -246,7 +261,7 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     # the forked process reads the mesh from its copy of this process's memory (nothing pickled) and
     # cuts its half out itself, while this one cuts the other
     with _HALVES_LOCK:
-        _HALVES = (vertices, faces, quality, first, target)
+        _HALVES = (vertices, faces, keep_near, first, target)
         try:
             with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
                 other = pool.submit(_decimate_half, False)
@@ -366,14 +381,16 @@ class ProxyTransfer:
         # builds them (and loads the compiled carry-back) while pymeshlab prepares the target
         with ThreadPoolExecutor(1) as pool:
             full = pool.submit(_full_resolution, v, f)
-            vs, fs, self.cleaning = prepare_target(v, f)
+            vs, fs, self.cleaning, piece = _prepare(v, f)
             t1 = time.perf_counter()
             # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
-            piece = pieces_of(len(vs), fs)
             reached = np.unique(piece[_tree(vs).query(v[idx])[1]])
-            vs, fs = _submesh(vs, fs, np.isin(piece[fs[:, 0]], reached))
+            fs = fs[np.isin(piece[fs[:, 0]], reached)]
             rep, tree = full.result()  # before the decimation, which takes both cores
-        pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size) if len(vs) > proxy_size else (vs, fs)
+        if np.bincount(piece)[reached].sum() > proxy_size:
+            pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size)
+        else:
+            pv, pf = _submesh(vs, fs, np.ones(len(fs), bool))
         self.decimate_seconds = time.perf_counter() - t1
         self.proxy_vertices = len(pv)
         # the pieces of the full mesh, and of the proxy by its nearest full-resolution vertex
