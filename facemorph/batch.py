@@ -22,7 +22,6 @@ core); ``"auto"`` or ``HOST:PORT`` joins a running cluster (``ray start --head``
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import logging
@@ -184,8 +183,8 @@ def capture_clip(path: Path, folder: Path, work: Path, settings: CaptureSettings
             if target.is_dir():
                 shutil.rmtree(target)
             os.replace(staging / f, target)
-        row.update({k: session.summary()[k] for k in ("frames", "faces_found", "blendshapes", "rms_mm_median")},
-                   status="ok")
+        summary = session.summary()
+        row.update({k: summary[k] for k in ("frames", "faces_found", "blendshapes", "rms_mm_median")}, status="ok")
         stats = session.provenance.get("stats", {})
         row["fps"] = stats.get("fps")
     except (ValueError, OSError, ModelsMissingError) as exc:
@@ -230,7 +229,7 @@ def check_settings(settings: CaptureSettings, exports: Sequence[str]) -> None:
         raise ValueError(f"exports: expected some of {', '.join(FORMATS)}, got {', '.join(bad)}")
 
 
-def _init_ray(address: str | None, workers: int | None) -> bool:
+def init_ray(address: str | None, workers: int | None) -> bool:
     """Connect to (or start) Ray; True when this call started it (and :func:`run` shuts it down)."""
     try:
         import ray
@@ -304,7 +303,7 @@ def _dispatch(paths, names, todo, out: Path, work: Path, settings, exports, addr
               worker_pids) -> dict[int, dict[str, Any]]:
     import ray
 
-    started = _init_ray(address, workers)
+    started = init_ray(address, workers)
     try:
         n = max(1, min(len(todo), workers or int(ray.cluster_resources().get("CPU", 1))))
         actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=TASK_RETRIES)(ClipWorker)
@@ -341,14 +340,9 @@ def _dispatch(paths, names, todo, out: Path, work: Path, settings, exports, addr
 
 def write_summary(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     """``summary.csv``: :data:`COLUMNS`, one row per input (written atomically)."""
-    from .files import atomic_write
+    from .files import write_rows
 
-    with atomic_write(path, "w") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore", lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
-    return path
+    return write_rows(path, rows, COLUMNS)
 
 
 def totals(rows: Sequence[dict[str, Any]], seconds: float) -> dict[str, Any]:

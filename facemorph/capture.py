@@ -139,14 +139,15 @@ class CaptureSettings:
             raise ValueError(f"orientation: expected one of {ORIENTATIONS}, got {self.orientation!r}")
         if self.rotate not in (0, 90, 180, 270):
             raise ValueError(f"rotate: expected 0, 90, 180 or 270 degrees, got {self.rotate}")
-        for name, low, high, unit in (("fov_deg", 1.0, 179.0, "degrees"), ("min_cutoff", 0.0, None, "Hz"),
-                                      ("beta", 0.0, None, ""), ("autosave_s", 0.0, None, "s"),
-                                      ("neutral_seconds", 0.0, None, "s")):
+        # (field, lowest, highest or None, unit, the lowest itself allowed)
+        for name, low, high, unit, closed in (("fov_deg", 1.0, 179.0, "degrees", False),
+                                              ("min_cutoff", 0.0, None, "Hz", False), ("beta", 0.0, None, "", True),
+                                              ("autosave_s", 0.0, None, "s", False),
+                                              ("neutral_seconds", 0.0, None, "s", False)):
             value = getattr(self, name)
-            ok = value > low if name not in ("beta",) else value >= low
-            if not (np.isfinite(value) and ok and (high is None or value <= high)):
-                span = f"in ({low:g}, {high:g}]" if high is not None else (f">= {low:g}" if name == "beta" else
-                                                                          f"> {low:g}")
+            above = value >= low if closed else value > low
+            if not (np.isfinite(value) and above and (high is None or value <= high)):
+                span = f"in ({low:g}, {high:g}]" if high is not None else f"{'>=' if closed else '>'} {low:g}"
                 raise ValueError(f"{name}: expected {span} {unit}".rstrip() + f", got {value}")
         if self.threads < 1:
             raise ValueError(f"threads: expected >= 1, got {self.threads}")

@@ -201,11 +201,13 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The capture settings' fields and the flags that set them: a bad value is reported by its flag.
+#: The capture and generation settings' fields and the flags that set them (a flag's argparse name is
+#: the flag without its dashes): the settings are made from them, and a bad value is reported by its flag.
 FLAG_OF = {"threshold_mm": "--threshold", "tolerance_sse": "--tolerance-sse", "policy": "--policy",
            "groups": "--groups", "max_shapes": "--max-shapes", "neutral": "--neutral",
            "min_cutoff": "--filter-min-cutoff", "beta": "--filter-beta", "fov_deg": "--fov",
-           "autosave_s": "--autosave", "threads": "--threads", "orientation": "--orientation", "rotate": "--rotate",
+           "keep_landmarks": "--keep-landmarks", "live": "--live", "autosave_s": "--autosave",
+           "threads": "--threads", "orientation": "--orientation", "rotate": "--rotate", "mirror": "--mirror",
            "max_frames": "--max-frames", "stream": "--stream", "backend": "--backend", "rig": "--rig",
            "rig_transfer": "--rig-transfer", "score_prior": "--score-prior", "smoothing": "--smoothing",
            "source": "--source"}
@@ -234,14 +236,9 @@ def _make_capture_settings(args: argparse.Namespace, base: dict[str, Any] | None
 
     known = {f.name for f in fields(CaptureSettings)}
     values = {k: v for k, v in (base or {}).items() if k in known}
-    flags = {"threshold_mm": "threshold", "tolerance_sse": "tolerance_sse", "policy": "policy", "groups": "groups",
-             "max_shapes": "max_shapes", "neutral": "neutral", "min_cutoff": "filter_min_cutoff",
-             "beta": "filter_beta", "fov_deg": "fov", "keep_landmarks": "keep_landmarks", "live": "live",
-             "autosave_s": "autosave", "threads": "threads", "orientation": "orientation", "rotate": "rotate",
-             "mirror": "mirror", "max_frames": "max_frames", "stream": "stream", "backend": "backend",
-             "rig": "rig", "rig_transfer": "rig_transfer", "score_prior": "score_prior"}
-    for field_name, arg in flags.items():
-        if hasattr(args, arg):
+    for field_name, flag in FLAG_OF.items():
+        arg = flag[2:].replace("-", "_")
+        if field_name in known and hasattr(args, arg):
             values[field_name] = getattr(args, arg)
     if "neutral" in values:
         values["neutral"] = str(values["neutral"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -59,6 +59,20 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[
         yield fh
         fh.flush()
         os.fsync(fh.fileno())
+
+
+def write_rows(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
+               columns: Sequence[str] | None = None) -> Path:
+    """A CSV table, written atomically: ``columns`` (default every key of the rows, in order of first
+    appearance) as the header, one line per row (keys outside ``columns`` left out)."""
+    import csv
+
+    cols = list(columns) if columns is not None else list(dict.fromkeys(k for r in rows for k in r))
+    with atomic_write(path, "w") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return Path(path)
 
 
 def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed: bool = True) -> Path:

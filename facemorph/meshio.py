@@ -158,6 +158,20 @@ def guess_units(vertices: NDArray[np.float64]) -> tuple[float, str]:
     return diag, "unknown"
 
 
+def pieces_of(n: int, faces: NDArray[np.int64], joined: NDArray[np.int64] | None = None) -> NDArray[np.int64]:
+    """(n,) the connected piece of each of ``n`` vertices over the triangles ``faces`` (m, 3), and the
+    vertex pairs ``joined`` (p, 2) taken as one (duplicates); a vertex on neither is a piece of its own."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pairs = [faces[:, :2], faces[:, 1:]]  # two edges of a triangle already join its three corners
+    if joined is not None:
+        pairs.append(joined)
+    edges = np.concatenate(pairs).astype(np.int64, copy=False)
+    adj = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    return connected_components(adj, directed=False)[1].astype(np.int64)
+
+
 def first_of_equal_rows(key: NDArray[np.int64]) -> NDArray[np.int64]:
     """(n,) for each row of ``key`` (n, d) the first row equal to it (itself when unique).
 
@@ -175,9 +189,6 @@ def first_of_equal_rows(key: NDArray[np.int64]) -> NDArray[np.int64]:
 
 def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> MeshReport:
     """Find duplicate and unreferenced vertices, degenerate faces and components; changes nothing."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64).reshape(-1, 3)
     n = len(v)
@@ -193,12 +204,7 @@ def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> Mes
     used[fr[good].ravel()] = True
     used = used[representative]
     unreferenced = np.flatnonzero(~used)
-    g = fr[good]
-    # two edges of a triangle already join its three corners
-    rows = np.concatenate([g[:, 0], g[:, 1], np.arange(n)])
-    cols = np.concatenate([g[:, 1], g[:, 2], representative])
-    adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    _n_comp, labels = connected_components(adj, directed=False)
+    labels = pieces_of(n, fr[good], np.stack([np.arange(n), representative], axis=1))
     # count components among referenced vertices only (each stray vertex is its own "component")
     n_surface = int(np.count_nonzero(np.bincount(labels[used]))) if used.any() else 0
-    return MeshReport(n, len(f), representative, good, unreferenced, labels.astype(np.int64), n_surface, diag, units)
+    return MeshReport(n, len(f), representative, good, unreferenced, labels, n_surface, diag, units)

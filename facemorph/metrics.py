@@ -191,11 +191,9 @@ def _surface_samples(vertices: NDArray[np.float64], faces: NDArray[np.int64]
 
 
 def _mesh(name: str, vertices, faces) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    from .validation import check_faces
+    from .validation import check_faces, check_vertices
 
-    v = as_array(f"{name}_vertices", vertices, np.float64)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.isfinite(v).all():
-        raise ValueError(f"{name}_vertices: expected finite (n >= 1, 3) cm, got {v.shape}")
+    v = check_vertices(f"{name}_vertices", vertices)
     f = check_faces(f"{name}_faces", faces, len(v))
     if len(f) == 0:
         raise ValueError(f"{name}_faces: expected at least one triangle")

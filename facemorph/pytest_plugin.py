@@ -53,9 +53,12 @@ class _Report:
         self.path = path
         self.tests: dict[str, dict[str, Any]] = {}
 
+    def entry(self, nodeid: str) -> dict[str, Any]:
+        return self.tests.setdefault(nodeid, {"outcome": None, "metrics": {}})
+
     def add(self, nodeid: str, name: str, value: Any) -> None:
-        entry = self.tests.setdefault(nodeid, {"outcome": None, "metrics": {}})
-        entry["metrics"][name] = value if isinstance(value, int | float | str | bool | None) else str(value)
+        plain = isinstance(value, int | float | str | bool | None)
+        self.entry(nodeid)["metrics"][name] = value if plain else str(value)
 
     def write(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,8 +94,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
     rep = yield
     report = item.config.stash.get(_REPORT_KEY, None)
     if report is not None and (rep.when == "call" or rep.outcome != "passed"):
-        entry = report.tests.setdefault(item.nodeid, {"outcome": None, "metrics": {}})
-        entry["outcome"] = rep.outcome
+        report.entry(item.nodeid)["outcome"] = rep.outcome
     return rep
 
 

@@ -169,7 +169,9 @@ def rasterize(vertices: NDArray[np.float64], faces: NDArray[np.int64], colours: 
     return cv2.resize(out, size, interpolation=cv2.INTER_AREA)
 
 
-def _triangle_kernel():
+@functools.cache
+def _compiled_fill():
+    """The triangle loop, compiled once per process (numba's disk cache across processes)."""
     import numba
 
     @numba.njit(cache=True, nogil=True)
@@ -204,11 +206,6 @@ def _triangle_kernel():
                             img[y, x, c] = b0 * shade[i0, c] + b1 * shade[i1, c] + b2 * shade[i2, c]
 
     return fill
-
-
-@functools.cache
-def _compiled_fill():
-    return _triangle_kernel()
 
 
 def _fill_triangles(px, depth, faces, shade, img, zbuf) -> None:

@@ -28,7 +28,6 @@ from them: ``error_over_time.png`` (the paper's Figure 10), ``rms_vs_shapes.png`
 
 from __future__ import annotations
 
-import csv
 import itertools
 import logging
 import time
@@ -46,8 +45,8 @@ log = logging.getLogger(__name__)
 RESULTS = "results.csv"
 METRICS = ("shapes", "train_rms_mm", "held_out_rms_mm", "held_out_p95_mm", "lip_gap_error_mm", "seconds", "status",
            "error")
-#: Grid keys that shape a clip's capture (its filter) rather than the generation.
-CAPTURE_KEYS = {"min_cutoff": "min_cutoff", "beta": "beta"}
+#: Grid keys that shape a clip's capture (its filter: CaptureSettings fields) rather than the generation.
+CAPTURE_KEYS = ("min_cutoff", "beta")
 GENERATION_KEYS = frozenset(f.name for f in fields(GenerationSettings))
 
 
@@ -132,11 +131,7 @@ def load_input(spec: str, base: Path, capture_keys: dict[str, Any]) -> dict[str,
         return {"frames": seq.frames, "clean": seq.frames, "neutral": seq.neutral, "faces": seq.faces}
     from .capture import CaptureSettings, capture
 
-    settings = CaptureSettings(rig="none", keep_landmarks=True)
-    if "min_cutoff" in capture_keys:
-        settings.min_cutoff = float(capture_keys["min_cutoff"])
-    if "beta" in capture_keys:
-        settings.beta = float(capture_keys["beta"])
+    settings = CaptureSettings(rig="none", keep_landmarks=True, **{k: float(v) for k, v in capture_keys.items()})
     session = capture(str(path), None, settings)
     metric = session.metric[session.found].astype(np.float64)
     if len(metric) < 10:
@@ -171,13 +166,13 @@ def run_one(data: dict[str, Any], settings: dict[str, Any], held_out: float) -> 
 
 def run(config: SweepConfig, out: str | Path, address: str | None = None, workers: int | None = None) -> SweepResult:
     """Run every (input, settings) of ``config`` on Ray; write the table and the plots in ``out``."""
-    import ray
-
-    from .batch import _init_ray
+    from .batch import init_ray
 
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    started = _init_ray(address, workers)
+    started = init_ray(address, workers)  # first: says how to install Ray when it is missing
+    import ray
+
     try:
         remote_load = ray.remote(num_cpus=1, max_retries=2)(_load_or_error)
         remote_run = ray.remote(num_cpus=1, max_retries=2)(_run_or_error)
@@ -232,14 +227,9 @@ def _setting_columns(config: SweepConfig) -> list[str]:
 
 def write_table(rows: list[dict[str, Any]], path: Path) -> Path:
     """The tidy table: one row per run, settings then metrics as columns (CSV, written atomically)."""
-    from .files import atomic_write
+    from .files import write_rows
 
-    cols = list(dict.fromkeys(k for r in rows for k in r))
-    with atomic_write(path, "w") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-    return path
+    return write_rows(path, rows)
 
 
 def _label(row: dict[str, Any], keys: list[str]) -> str:

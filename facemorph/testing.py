@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import metrics
+from .tolerances import WEIGHT_BOX_TOL
 from .validation import as_array
 
 #: Worst vertices named in a failure message.
@@ -106,7 +107,7 @@ def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = N
     if np.isinf(w).any():
         problems.append(f"{int(np.isinf(w).sum())} infinite values")
     fin = w[np.isfinite(w)]
-    tol = 1e-9
+    tol = WEIGHT_BOX_TOL
     if fin.size and (fin.min() < -tol or fin.max() > 1 + tol):
         bad = np.argwhere(np.isfinite(w) & ((w < -tol) | (w > 1 + tol)))[:5]
         problems.append("outside [0, 1]: " + ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in bad))

@@ -29,11 +29,17 @@ class SurfaceTexture:
     image: NDArray[np.uint8]
 
 
+def _rgb(img: NDArray[np.uint8] | None) -> NDArray[np.uint8] | None:
+    """OpenCV's BGR image as RGB (None stays None: the image could not be read)."""
+    import cv2
+
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 def _read_image(path: Path) -> NDArray[np.uint8] | None:
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return _rgb(cv2.imread(str(path), cv2.IMREAD_COLOR))
 
 
 def _obj_texture(path: Path, n_faces: int) -> SurfaceTexture | None:
@@ -113,8 +119,7 @@ def _gltf_texture(path: Path, vertices: NDArray[np.float64], faces: NDArray[np.i
     if image_ref.bufferView is not None:
         view = gltf.bufferViews[image_ref.bufferView]
         data = np.frombuffer(blob, np.uint8, view.byteLength, view.byteOffset or 0)
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        image = None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        image = _rgb(cv2.imdecode(data, cv2.IMREAD_COLOR))
     else:
         image = _read_image(path.parent / image_ref.uri) if image_ref.uri else None
     if image is None:

@@ -32,3 +32,7 @@ DUPLICATE_REL = 1e-9
 #: A triangle is degenerate when its area is below this fraction of the squared bounding-box diagonal
 #: (1e-14 of (30 cm)^2 ~ 1e-11 cm^2): a cotangent weight on it would overflow.
 SLIVER_AREA_REL = 1e-14
+
+#: A blendshape weight may pass its [0, 1] box by this much (round-off of the bounded solves) and still
+#: be valid (facemorph.testing.assert_weights_valid).
+WEIGHT_BOX_TOL = 1e-9

@@ -239,7 +239,7 @@ def register_face(source_vertices: NDArray[np.float64], source_faces: NDArray[np
         dist = np.linalg.norm(tv[nn_full] - x, axis=1)
         return Registration(nn_full, x, dist, float(s))
     log.debug("registration: scale %.4g, median distance to target %.3g, 95%% %.3g target units", s,
-             float(np.median(dist)), float(np.quantile(dist, 0.95)))
+              float(np.median(dist)), float(np.quantile(dist, 0.95)))
     return Registration(used[nn], x, dist, float(s))
 
 

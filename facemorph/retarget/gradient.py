@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..meshio import inspect_mesh
 from ..procrustes import weighted_similarity
 from ..validation import as_array, check_faces, check_vertices
-from .transfer import FAR_SPACINGS, TransferReport, solve_nodes
+from .transfer import TransferReport, constraint_average, default_far_distance, nodes_to_vertices, solve_nodes
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +54,6 @@ class GradientTransfer:
                  far_distance: float | None = None) -> None:
         import igl
         import scipy.sparse as sp
-        from scipy.spatial import cKDTree
-
         t0 = time.perf_counter()
         v = check_vertices("target_vertices", target_vertices)
         f = check_faces("target_faces", target_faces, len(v))
@@ -75,11 +73,7 @@ class GradientTransfer:
         nodes, local, faces = solve_nodes(rep, f)  # merged, referenced vertices, as the biharmonic transfer
         node_of = rep.representative
         vn = v[nodes]
-        cnode = local[node_of[ti]]
-        cnodes, self._slot = np.unique(cnode, return_inverse=True)
-        counts = np.bincount(self._slot, minlength=len(cnodes)).astype(np.float64)
-        self._average = sp.csr_matrix((1.0 / counts[self._slot], (self._slot, np.arange(len(ti)))),
-                                      shape=(len(cnodes), len(ti)))
+        cnodes, self._slot, self._average = constraint_average(local[node_of[ti]])
         # each target face reads the source triangle under its centroid (the source mapped onto the target)
         aligned = s * vs @ r.T + t
         centroids = vn[faces].mean(axis=1)
@@ -88,11 +82,7 @@ class GradientTransfer:
         good = np.flatnonzero(src_area > 1e-12 * max(float(np.median(src_area)), 1e-300))
         d2, src_face, _ = igl.point_mesh_squared_distance(centroids, aligned, fs[good])
         src_face = good[np.asarray(src_face, np.int64)]
-        if far_distance is None:
-            cpos = vn[cnodes]
-            spacing = cKDTree(cpos).query(cpos, k=2)[0][:, 1] if len(cpos) > 1 else np.ones(1)
-            far_distance = FAR_SPACINGS * float(np.median(spacing))
-        self.far_distance = float(far_distance)
+        self.far_distance = float(default_far_distance(vn[cnodes]) if far_distance is None else far_distance)
         self._src_face = np.asarray(src_face, np.int64)
         self._covered = np.sqrt(np.maximum(d2, 0)) <= self.far_distance
         # pieces with no correspondence stay: their nodes are fixed at zero
@@ -141,8 +131,4 @@ class GradientTransfer:
         y_c = self._average @ moved.transpose(1, 0, 2).reshape(len(self._si), 3 * k)
         y = np.vstack([y_c, np.zeros((len(self._fixed), 3 * k))])
         z = igl.min_quad_with_fixed_solve(self._data, -b, y, np.zeros((0, 3 * k)))
-        z = np.asarray(z).reshape(self._n_nodes, k, 3)
-        out = np.zeros((k, self.n, 3))
-        has = self._local[self.mesh.representative] >= 0
-        out[:, has] = z[self._local[self.mesh.representative[has]]].transpose(1, 0, 2)
-        return out
+        return nodes_to_vertices(np.asarray(z).reshape(self._n_nodes, k, 3), self.mesh, self._local)

@@ -153,10 +153,11 @@ TRANSFER_METHODS = ("biharmonic", "gradient")
 
 
 def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64], target_faces: NDArray[np.int64],
-                   source_index: NDArray[np.int64], target_index: NDArray[np.int64], **kwargs: Any,
-                   ) -> tuple[BlendshapeModel, DeformationTransfer]:
-    """The source's shapes carried onto the target mesh (kwargs go to :func:`.scan.make_transfer`:
-    ``proxy`` and those of :class:`DeformationTransfer`; a scan-size target is solved on a proxy).
+                   source_index: NDArray[np.int64], target_index: NDArray[np.int64], method: str = "biharmonic",
+                   **kwargs: Any) -> tuple[BlendshapeModel, DeformationTransfer]:
+    """The source's shapes carried onto the target mesh by ``method`` (:data:`TRANSFER_METHODS`; kwargs go
+    to :func:`.scan.make_transfer`: ``proxy`` and those of :class:`DeformationTransfer`, a scan-size
+    target solved on a proxy; or to :class:`.gradient.GradientTransfer`: ``far_distance``).
 
     The result has the target as its neutral and the transferred *effective* shapes (group weights
     applied) as deltas; names, group names and each shape's group are the source's, and every group
@@ -165,7 +166,6 @@ def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64]
     """
     from .scan import make_transfer
 
-    method = kwargs.pop("method", "biharmonic")
     if method not in TRANSFER_METHODS:
         raise ValueError(f"method: expected one of {TRANSFER_METHODS}, got {method!r}")
     if method == "gradient":

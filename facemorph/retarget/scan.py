@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..memory import ordinary_pages
-from ..meshio import inspect_mesh
+from ..meshio import inspect_mesh, pieces_of
 from ..validation import as_array, check_faces, check_vertices
 from .transfer import DeformationTransfer, TransferReport
 
@@ -110,27 +110,15 @@ class CleaningReport:
 def _meshset(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64] | None = None):
     import pymeshlab as ml
 
+    extra = {} if quality is None else {"v_scalar_array": quality}
     ms = ml.MeshSet()
-    if quality is None:
-        ms.add_mesh(ml.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32)))
-    else:
-        ms.add_mesh(ml.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32), v_scalar_array=quality))
+    ms.add_mesh(ml.Mesh(vertex_matrix=vertices, face_matrix=faces.astype(np.int32), **extra))
     return ms
 
 
 def _arrays(ms) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     m = ms.current_mesh()
     return np.asarray(m.vertex_matrix(), np.float64), np.asarray(m.face_matrix(), np.int64)
-
-
-def pieces_of(n: int, faces: NDArray[np.int64]) -> NDArray[np.int64]:
-    """(n,) the connected piece of each vertex (a vertex on no face is a piece of its own)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    adj = coo_matrix((np.ones(3 * len(faces)), (faces.reshape(-1), np.roll(faces, 1, axis=1).reshape(-1))),
-                     shape=(n, n))
-    return connected_components(adj, directed=False)[1].astype(np.int64)
 
 
 def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64],
@@ -295,8 +283,8 @@ class ProxyMap:
         self.distance = np.full(n, np.inf)
         face_piece = proxy_piece[proxy_faces[:, 0]]
         order = np.argsort(point_piece, kind="stable")
-        bounds = np.searchsorted(point_piece[order], np.unique(point_piece), side="left")
         pieces = np.unique(point_piece)
+        bounds = np.searchsorted(point_piece[order], pieces, side="left")
         for j, piece in enumerate(pieces):
             idx = order[bounds[j] : bounds[j + 1] if j + 1 < len(bounds) else n]
             fsel = proxy_faces[face_piece == piece]
@@ -394,7 +382,6 @@ class ProxyTransfer:
         self.decimate_seconds = time.perf_counter() - t1
         self.proxy_vertices = len(pv)
         # the pieces of the full mesh, and of the proxy by its nearest full-resolution vertex
-        self._rep = rep
         full_piece = rep.component
         proxy_piece = full_piece[tree.query(pv)[1]]
         # each correspondence on the nearest proxy vertex of its own piece

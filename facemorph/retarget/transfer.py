@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -69,6 +70,34 @@ def solve_nodes(rep: MeshReport, faces: NDArray[np.int64]) -> tuple[NDArray[np.i
     local = np.full(rep.n_vertices, -1, np.int64)
     local[nodes] = np.arange(len(nodes))
     return nodes, local, local[node_of[faces[rep.good_faces]]]
+
+
+def constraint_average(constraint_node: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64], Any]:
+    """Several correspondences on one node have their displacements averaged: the constrained nodes
+    (c',), each correspondence's slot among them (c,), and the (c', c) averaging matrix (sparse)."""
+    import scipy.sparse as sp
+
+    cnodes, slot = np.unique(constraint_node, return_inverse=True)
+    counts = np.bincount(slot, minlength=len(cnodes)).astype(np.float64)
+    average = sp.csr_matrix((1.0 / counts[slot], (slot, np.arange(len(slot)))), shape=(len(cnodes), len(slot)))
+    return cnodes, slot, average
+
+
+def default_far_distance(constrained: NDArray[np.float64]) -> float:
+    """:data:`FAR_SPACINGS` x the median nearest-neighbour spacing of the constrained positions (c, 3)."""
+    from scipy.spatial import cKDTree
+
+    spacing = cKDTree(constrained).query(constrained, k=2)[0][:, 1] if len(constrained) > 1 else np.ones(1)
+    return FAR_SPACINGS * float(np.median(spacing))
+
+
+def nodes_to_vertices(z: NDArray[np.float64], rep: MeshReport, local: NDArray[np.int64]) -> NDArray[np.float64]:
+    """(k, n, 3) every vertex's value from the solve nodes' ``z`` (n_nodes, k, 3): duplicates share their
+    node's, unreferenced vertices get zero."""
+    out = np.zeros((z.shape[1], rep.n_vertices, 3))
+    has = local[rep.representative] >= 0
+    out[:, has] = z[local[rep.representative[has]]].transpose(1, 0, 2)
+    return out
 
 
 class DeformationTransfer:
@@ -127,20 +156,13 @@ class DeformationTransfer:
         if (self._constraint_node < 0).any():
             bad = idx[self._constraint_node < 0][:5]
             raise ValueError(f"target_index: correspondences on unreferenced vertices (e.g. {bad.tolist()})")
-        # several correspondences on one node: their displacements are averaged
-        cnodes, self._slot = np.unique(self._constraint_node, return_inverse=True)
-        counts = np.bincount(self._slot, minlength=len(cnodes)).astype(np.float64)
-        self._average = sp.csr_matrix((1.0 / counts[self._slot], (self._slot, np.arange(len(idx)))),
-                                      shape=(len(cnodes), len(idx)))
+        cnodes, self._slot, self._average = constraint_average(self._constraint_node)
 
         # far nodes: in a component with no correspondence, or out of reach
         comp = rep.component[nodes]
         reached = np.isin(comp, rep.component[nodes[cnodes]])
         cpos = vn[cnodes]
-        if far_distance is None:
-            spacing = cKDTree(cpos).query(cpos, k=2)[0][:, 1] if len(cpos) > 1 else np.ones(1)
-            far_distance = FAR_SPACINGS * float(np.median(spacing))
-        self.far_distance = float(far_distance)
+        self.far_distance = float(default_far_distance(cpos) if far_distance is None else far_distance)
         dist = cKDTree(cpos).query(vn)[0]
         far_nodes = np.flatnonzero((~reached) | (dist > self.far_distance))
         far_nodes = np.setdiff1d(far_nodes, cnodes)
@@ -182,24 +204,14 @@ class DeformationTransfer:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, c, 3) at the correspondences."""
         import igl
 
-        d = as_array("deltas", deltas, np.float64)
-        if d.ndim == 2:
-            d = d[None]
-        if d.ndim != 3 or d.shape[1:] != (self._average.shape[1], 3):
-            raise ValueError(f"deltas: expected shape (k, {self._average.shape[1]}, 3), got {d.shape}")
-        k = len(d)
-        # into the target frame, then averaged per constrained node: (n_c, k * 3)
-        moved = self._scale * d @ self._rotation.T
-        y_c = self._average @ moved.transpose(1, 0, 2).reshape(moved.shape[1], k * 3)
+        y_c = self._constrained(deltas)
+        k = y_c.shape[1] // 3
         y_far = np.zeros((len(self._far_nodes), k * 3))
         if self.far == "rigid" and len(self._far_nodes):
             y_far = self._rigid_far(y_c.reshape(-1, k, 3)).reshape(len(self._far_nodes), k * 3)
         y = np.vstack([y_c, y_far])
         z = igl.min_quad_with_fixed_solve(self._data, np.zeros((self._n_nodes, k * 3)), y, np.zeros((0, k * 3)))
-        z = np.asarray(z).reshape(self._n_nodes, k, 3)
-        out = np.zeros((k, self.n, 3))
-        has = self._local[self.mesh.representative] >= 0
-        out[:, has] = z[self._local[self.mesh.representative[has]]].transpose(1, 0, 2)
+        out = nodes_to_vertices(np.asarray(z).reshape(self._n_nodes, k, 3), self.mesh, self._local)
         if self.far == "rigid" and len(self.mesh.unreferenced):
             unref = self.mesh.unreferenced
             out[:, unref] = self._rigid_at(y_c.reshape(-1, k, 3), self._v[unref])
@@ -208,13 +220,17 @@ class DeformationTransfer:
     def rigid_at(self, deltas: ArrayLike, positions: ArrayLike) -> NDArray[np.float64]:
         """(k, p, 3) the displacement at ``positions`` (target units) of the best rigid motion of the
         correspondences under source deltas (k, c, 3): what ``far="rigid"`` gives far vertices."""
+        y_c = self._constrained(deltas)
+        return self._rigid_at(y_c.reshape(len(y_c), -1, 3), check_vertices("positions", positions))
+
+    def _constrained(self, deltas: ArrayLike) -> NDArray[np.float64]:
+        """(n_c, k * 3) the source deltas (k, c, 3) in the target frame, averaged per constrained node."""
         d = as_array("deltas", deltas, np.float64)
         d = d[None] if d.ndim == 2 else d
         if d.ndim != 3 or d.shape[1:] != (self._average.shape[1], 3):
             raise ValueError(f"deltas: expected shape (k, {self._average.shape[1]}, 3), got {d.shape}")
         moved = self._scale * d @ self._rotation.T
-        y_c = self._average @ moved.transpose(1, 0, 2).reshape(moved.shape[1], len(d) * 3)
-        return self._rigid_at(y_c.reshape(-1, len(d), 3), check_vertices("positions", positions))
+        return self._average @ moved.transpose(1, 0, 2).reshape(moved.shape[1], len(d) * 3)
 
     def _rigid_far(self, y_c: NDArray[np.float64]) -> NDArray[np.float64]:
         pos = self._v[self._nodes[self._far_nodes]]
