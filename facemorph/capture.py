@@ -119,10 +119,14 @@ class CaptureSettings:
     #: (GenerationSettings.score_prior; 1: as strong as each shape's own geometry, the value that gave
     #: the rig's channels their meaning on every clip in benchmarks/arkit_rig.py; 0: geometry alone)
     score_prior: float = 1.0
+    #: what a generated shape is made of, and its Laplacian smoothing, cm^2 (GenerationSettings)
+    source: str = GenerationSettings.source
+    smoothing: float = GenerationSettings.smoothing
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
-                                  groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior)
+                                  groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior,
+                                  source=self.source, smoothing=self.smoothing)
 
     def __post_init__(self) -> None:
         """Every value is checked here, before any model loads (messages name the field)."""

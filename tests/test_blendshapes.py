@@ -274,6 +274,8 @@ def test_model_validation(face):
         GenerationSettings(policy="greedy")
     with pytest.raises(ValueError, match="threshold_mm"):
         GenerationSettings(threshold_mm=0)
+    with pytest.raises(ValueError, match="smoothing: expected >= 0"):
+        GenerationSettings(smoothing=-0.1)
     with pytest.raises(ValueError, match="frames: expected"):
         fit_sequence(model, np.zeros((3, 10, 3)))
 

@@ -107,6 +107,7 @@ def test_a_poor_geometric_match_warns(caplog):
     (["--fov", "0"], "--fov: expected in (1, 179] degrees"),
     (["--filter-min-cutoff", "0"], "--filter-min-cutoff: expected > 0 Hz"),
     (["--score-prior", "-2"], "--score-prior: expected >= 0"),
+    (["--smoothing", "-0.1"], "--smoothing: expected >= 0 cm^2"),
 ])
 def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, capsys, args, flag):
     import time
@@ -116,6 +117,15 @@ def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, c
     err = capsys.readouterr().err
     assert flag in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x.npz").exists() and time.perf_counter() - start < 60
+
+
+@pytest.mark.parametrize("verb", ["capture", "batch"])
+def test_the_generation_flags_reach_the_capture_generator(verb):
+    from facemorph.cli import _capture_settings, build_parser
+
+    args = build_parser().parse_args([verb, "clip.mp4", "-o", "out", "--source", "delta", "--smoothing", "0.25"])
+    generation = _capture_settings(args).generation()
+    assert generation.source == "delta" and generation.smoothing == pytest.approx(0.25)
 
 
 def test_fit_takes_only_the_flags_it_uses(tmp_path, capsys):

@@ -121,6 +121,8 @@ class GenerationSettings:
             raise ValueError(f"tolerance_sse: expected > 0 cm^2, got {self.tolerance_sse}")
         if self.max_shapes < 1:
             raise ValueError(f"max_shapes: expected >= 1, got {self.max_shapes}")
+        if not self.smoothing >= 0:
+            raise ValueError(f"smoothing: expected >= 0 cm^2 (0: off), got {self.smoothing}")
         if not 0 <= self.novelty < 1:
             raise ValueError(f"novelty: expected in [0, 1), got {self.novelty}")
         if self.refine_every < 0 or self.buffer_frames < 1:
