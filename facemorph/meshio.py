@@ -187,6 +187,39 @@ def first_of_equal_rows(key: NDArray[np.int64]) -> NDArray[np.int64]:
     return first
 
 
+def snap_close_vertices(vertices: NDArray[np.float64], radius: float, tree=None) -> tuple[NDArray[np.float64], int]:
+    """Vertices within ``radius`` of one another moved onto one position, so that an exact duplicate
+    merge joins them: what VCG's close-vertex merge does before its duplicate removal, on a KD-tree.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, any units; ``radius`` in the same units (>= 0).
+    tree : a ``scipy.spatial.cKDTree`` of ``vertices``, if one is at hand.
+
+    Returns
+    -------
+    (n, 3) float64, the vertices (a copy only when some move), each group of vertices chained by
+    distances < ``radius`` on the position of its first (lowest-index) vertex; and how many moved.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, np.float64)
+    if not radius >= 0:
+        raise ValueError(f"radius: expected a distance >= 0, got {radius!r}")
+    tree = cKDTree(v) if tree is None else tree
+    pairs = tree.query_pairs(radius, output_type="ndarray") if len(v) and radius > 0 else np.zeros((0, 2), int)
+    pairs = pairs[(v[pairs[:, 0]] != v[pairs[:, 1]]).any(axis=1)]  # equal ones need no move
+    if not len(pairs):
+        return v, 0
+    members, local = np.unique(pairs, return_inverse=True)
+    group = pieces_of(len(members), np.zeros((0, 3), np.int64), local.reshape(-1, 2))
+    first = np.full(group.max() + 1, len(v), np.int64)
+    np.minimum.at(first, group, members)  # members are sorted: the lowest index of each group
+    out = v.copy()
+    out[members] = v[first[group]]
+    return out, int(np.count_nonzero((out[members] != v[members]).any(axis=1)))
+
+
 def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> MeshReport:
     """Find duplicate and unreferenced vertices, degenerate faces and components; changes nothing."""
     v = np.asarray(vertices, np.float64)
@@ -204,7 +237,8 @@ def inspect_mesh(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> Mes
     used[fr[good].ravel()] = True
     used = used[representative]
     unreferenced = np.flatnonzero(~used)
-    labels = pieces_of(n, fr[good], np.stack([np.arange(n), representative], axis=1))
+    twins = np.flatnonzero(representative != np.arange(n))  # the faces already use the representatives
+    labels = pieces_of(n, fr[good], np.stack([twins, representative[twins]], axis=1))
     # count components among referenced vertices only (each stray vertex is its own "component")
     n_surface = int(np.count_nonzero(np.bincount(labels[used]))) if used.any() else 0
     return MeshReport(n, len(f), representative, good, unreferenced, labels, n_surface, diag, units)

@@ -37,6 +37,11 @@ def messy_mesh():
     extra_v.append(v[0])
     uses0 = np.flatnonzero((f == 0).any(axis=1))[0]
     f[uses0][f[uses0] == 0] = n
+    # ... and vertex 1 as a near-twin (1e-7 of the size apart: float printing), in one face of its own
+    diagonal = np.linalg.norm(np.ptp(v, axis=0))
+    extra_v.append(v[1] + 1e-7 * diagonal / np.sqrt(3))
+    uses1 = np.flatnonzero((f == 1).any(axis=1))[0]
+    f[uses1][f[uses1] == 1] = n + 1
     # 2. a duplicate face, 3. a zero-area face (a repeated index)
     extra_f += [f[10].copy(), [f[20][0], f[20][0], f[20][1]]]
     # 4. an unreferenced vertex
@@ -58,7 +63,7 @@ def test_preparation_counts_every_defect_and_keeps_the_file_as_it_is():
     v0, f0 = v.copy(), f.copy()
     vs, fs, report = prepare_target(v, f)
     assert report.vertices == len(v) and report.faces == len(f)
-    assert report.merged_vertices == 1
+    assert report.merged_vertices == 2  # the exact copy and the near-twin
     assert report.duplicate_faces == 1
     assert report.zero_area_faces == 1
     assert report.unreferenced_vertices == 1
@@ -66,9 +71,38 @@ def test_preparation_counts_every_defect_and_keeps_the_file_as_it_is():
     assert report.small_pieces == 1 and report.small_piece_vertices == 3  # reported, not removed
     assert report.holes >= 4  # the face's border, two eyes, the mouth (and the loose triangle's border)
     assert report.solve_vertices == len(vs) and len(vs) < len(v) and len(fs) < len(f)
-    assert any("merged 1 close vertices" in line for line in report.lines())
+    assert any("merged 2 close vertices" in line for line in report.lines())
     # the caller's arrays are untouched: the cleaning serves the solve only
     assert np.array_equal(v, v0) and np.array_equal(f, f0)
+
+
+def test_the_close_vertex_merge_is_pymeshlabs():
+    """Snapping on a KD-tree then removing duplicates merges what meshing_merge_close_vertices does."""
+    import pymeshlab as ml
+
+    from facemorph.retarget.scan import MERGE_REL
+
+    face = load_canonical_face()
+    v, f = face.vertices.copy(), face.faces.copy()
+    diagonal = np.linalg.norm(np.ptp(v, axis=0))
+    # copies of vertices 0..5 in one face each: exact, 0.1 and 0.5 of the radius away (merged), and
+    # 2 and 10 times it (kept apart)
+    offsets = np.array([0.0, 0.1, 0.5, 0.5, 2.0, 10.0]) * MERGE_REL * diagonal / np.sqrt(3)
+    twins = []
+    for i, off in enumerate(offsets):
+        user = np.flatnonzero((f == i).any(axis=1))[0]
+        f[user][f[user] == i] = len(v) + i
+        twins.append(v[i] + off)
+    v = np.vstack([v, twins])
+    vs, _fs, report = prepare_target(v, f)
+    assert report.merged_vertices == 4
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    # pymeshlab's percentage is of 1/100 of the bounding-box diagonal (PyMeshLab issue 377)
+    ms.meshing_merge_close_vertices(threshold=ml.PercentageValue(MERGE_REL * 1e4))
+    theirs = ms.current_mesh().vertex_matrix()
+    assert len(theirs) == len(vs) == len(v) - 4
+    assert np.array_equal(np.unique(theirs, axis=0), np.unique(vs, axis=0))
 
 
 def test_a_clean_mesh_reports_nothing_to_fix():
@@ -261,6 +295,24 @@ def test_first_of_equal_rows_is_what_numpy_unique_gives():
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     assert np.array_equal(first_of_equal_rows(key), first[inverse.reshape(-1)])
     assert np.array_equal(first_of_equal_rows(np.arange(12).reshape(4, 3)), np.arange(4))
+
+
+def test_snapping_close_vertices_joins_chains_onto_their_first_and_leaves_the_rest():
+    from facemorph.meshio import snap_close_vertices
+
+    v = np.array([[0, 0, 0], [5, 0, 0], [5e-7, 0, 0], [5, 8e-7, 0], [9e-7, 0, 0], [0, 3e-6, 0]], float)
+    out, moved = snap_close_vertices(v, 1e-6)
+    # 0-2-4 chain within 1e-6 steps onto vertex 0; 3 onto 1; 5 is 3e-6 away from all: stays
+    assert moved == 3
+    assert np.array_equal(out[[2, 4]], v[[0, 0]]) and np.array_equal(out[3], v[1])
+    assert np.array_equal(out[[0, 1, 5]], v[[0, 1, 5]])
+    assert np.array_equal(v[2], [5e-7, 0, 0])  # the input is not changed
+    same, none = snap_close_vertices(v, 1e-9)
+    assert none == 0 and np.array_equal(same, v)
+    twins = np.array([[1.0, 2, 3], [1.0, 2, 3]])
+    assert snap_close_vertices(twins, 1e-3)[1] == 0  # equal already: nothing moves
+    with pytest.raises(ValueError, match="radius"):
+        snap_close_vertices(v, -1.0)
 
 
 def test_ordinary_pages_restores_numpy_setting():

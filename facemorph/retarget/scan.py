@@ -6,9 +6,11 @@ bits. The smoothness solve of :class:`.transfer.DeformationTransfer` grows faste
 interpolates is smooth. So:
 
 1. **Preparation** (:func:`prepare_target`, pymeshlab filters): merge close vertices
-   (``meshing_merge_close_vertices``), remove duplicate faces, zero-area faces and unreferenced
-   vertices (``meshing_remove_duplicate_faces``, ``meshing_remove_null_faces``,
-   ``meshing_remove_unreferenced_vertices``), repair non-manifold edges and vertices
+   (closer than :data:`MERGE_REL` of the bounding-box diagonal: snapped together on a KD-tree, then
+   joined by ``meshing_remove_duplicate_vertices``; ``meshing_merge_close_vertices`` does the same in
+   two steps of its own, and merges the same vertices at 1.7 M in 5.3 s against 1.6 s), remove
+   duplicate faces, zero-area faces and unreferenced vertices (``meshing_remove_duplicate_faces``,
+   ``meshing_remove_null_faces``, ``meshing_remove_unreferenced_vertices``), repair non-manifold edges and vertices
    (``meshing_repair_non_manifold_edges``, ``meshing_repair_non_manifold_vertices``). Small
    disconnected pieces and holes are counted (``get_topological_measures``), never changed. The
    :class:`CleaningReport` says what was found. The cleaned mesh only serves the solve: the output
@@ -42,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..memory import ordinary_pages
-from ..meshio import inspect_mesh, pieces_of
+from ..meshio import inspect_mesh, pieces_of, snap_close_vertices
 from ..validation import as_array, check_faces, check_vertices
 from .transfer import DeformationTransfer, TransferReport
 
@@ -62,8 +64,9 @@ NEAR_WEIGHT = 20.0
 KEEP_WEIGHT = 1e4
 #: Above this many vertices, the proxy is decimated in two halves at once (two cores).
 PARALLEL_VERTICES = 400_000
-#: Vertices closer than this share of the bounding-box diagonal are merged (percent, pymeshlab's unit).
-MERGE_PERCENT = 1e-4
+#: Vertices closer than this share of the bounding-box diagonal are merged (1e-6 of a 30 cm head is
+#: 0.3 um: float-printing twins; a modelled gap is wider).
+MERGE_REL = 1e-6
 #: A connected piece with fewer than this share of the vertices is "small" (reported, not removed).
 SMALL_PIECE_SHARE = 0.01
 
@@ -130,14 +133,19 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
     return _prepare(vertices, faces)[:3]
 
 
-def _prepare(vertices: ArrayLike, faces: ArrayLike):
-    """:func:`prepare_target`, and the connected piece of each solve-mesh vertex (n',)."""
+def _prepare(vertices: ArrayLike, faces: ArrayLike, tree=None):
+    """:func:`prepare_target`, and the connected piece of each solve-mesh vertex (n',); ``tree`` a
+    KD-tree of the vertices if one is at hand."""
     import pymeshlab as ml
 
     t0 = time.perf_counter()
     v = check_vertices("vertices", vertices)
     f = check_faces("faces", faces, len(v))
-    ms = _meshset(v, f)
+    # VCG's close merge moves close vertices together, then removes the duplicates; its search took
+    # 5.3 s at 1.7 M vertices (and its percentage is of 1/100 of the diagonal: PyMeshLab issue 377)
+    diagonal = float(np.linalg.norm(np.ptp(v, axis=0))) if len(v) else 0.0
+    snapped, _moved = snap_close_vertices(v, MERGE_REL * diagonal, tree)
+    ms = _meshset(snapped, f)
     n0, m0 = ms.current_mesh().vertex_number(), ms.current_mesh().face_number()
     ms.meshing_remove_null_faces()  # first: a face with a repeated index is zero-area, not a duplicate
     m1 = ms.current_mesh().face_number()
@@ -151,7 +159,7 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike):
     measured.add_mesh(ms.current_mesh())
     with ThreadPoolExecutor(1) as pool:
         measuring = pool.submit(measured.get_topological_measures)
-        ms.meshing_merge_close_vertices(threshold=ml.PercentageValue(MERGE_PERCENT))
+        ms.meshing_remove_duplicate_vertices()
         n1 = ms.current_mesh().vertex_number()
         ms.meshing_remove_unreferenced_vertices()
         n2 = ms.current_mesh().vertex_number()
@@ -343,9 +351,9 @@ def _tree(points: NDArray[np.float64]):
 
 
 def _full_resolution(vertices: NDArray[np.float64], faces: NDArray[np.int64]):
-    """The full mesh's :class:`~facemorph.meshio.MeshReport` and KD-tree; the carry-back kernel loaded."""
+    """The full mesh's :class:`~facemorph.meshio.MeshReport`; the carry-back kernel loaded."""
     _gather_kernel()
-    return inspect_mesh(vertices, faces), _tree(vertices)
+    return inspect_mesh(vertices, faces)
 
 
 class ProxyTransfer:
@@ -365,16 +373,17 @@ class ProxyTransfer:
         if len(idx) < 3 or idx.min() < 0 or idx.max() >= len(v):
             raise ValueError(f"target_index: expected at least 3 indices in [0, {len(v)}), got {len(idx)}")
         self.n = len(v)
-        # the full mesh's own pieces and search tree are needed only after the decimation: a thread
-        # builds them (and loads the compiled carry-back) while pymeshlab prepares the target
+        # the full mesh's own pieces are needed only after the decimation: a thread finds them (and
+        # loads the compiled carry-back) while pymeshlab prepares the target
+        tree = _tree(v)
         with ThreadPoolExecutor(1) as pool:
             full = pool.submit(_full_resolution, v, f)
-            vs, fs, self.cleaning, piece = _prepare(v, f)
+            vs, fs, self.cleaning, piece = _prepare(v, f, tree)
             t1 = time.perf_counter()
             # only the pieces the correspondences reach are solved (the others do not move, or move rigidly)
             reached = np.unique(piece[_tree(vs).query(v[idx])[1]])
             fs = fs[np.isin(piece[fs[:, 0]], reached)]
-            rep, tree = full.result()  # before the decimation, which takes both cores
+            rep = full.result()  # before the decimation, which takes both cores
         if np.bincount(piece)[reached].sum() > proxy_size:
             pv, pf = decimate_proxy(vs, fs, v[idx], proxy_size)
         else:
