@@ -13,11 +13,15 @@ import gzip
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .tolerances import DUPLICATE_REL, LENGTH_EPS_CM, SLIVER_AREA_REL
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +191,8 @@ def first_of_equal_rows(key: NDArray[np.int64]) -> NDArray[np.int64]:
     return first
 
 
-def snap_close_vertices(vertices: NDArray[np.float64], radius: float, tree=None) -> tuple[NDArray[np.float64], int]:
+def snap_close_vertices(vertices: NDArray[np.float64], radius: float,
+                        tree: cKDTree | None = None) -> tuple[NDArray[np.float64], int]:
     """Vertices within ``radius`` of one another moved onto one position, so that an exact duplicate
     merge joins them: what VCG's close-vertex merge does before its duplicate removal, on a KD-tree.
 
@@ -199,7 +204,7 @@ def snap_close_vertices(vertices: NDArray[np.float64], radius: float, tree=None)
     Returns
     -------
     (n, 3) float64, the vertices (a copy only when some move), each group of vertices chained by
-    distances < ``radius`` on the position of its first (lowest-index) vertex; and how many moved.
+    distances <= ``radius`` on the position of its lowest-index vertex; and how many moved.
     """
     from scipy.spatial import cKDTree
 
@@ -208,13 +213,13 @@ def snap_close_vertices(vertices: NDArray[np.float64], radius: float, tree=None)
         raise ValueError(f"radius: expected a distance >= 0, got {radius!r}")
     tree = cKDTree(v) if tree is None else tree
     pairs = tree.query_pairs(radius, output_type="ndarray") if len(v) and radius > 0 else np.zeros((0, 2), int)
-    pairs = pairs[(v[pairs[:, 0]] != v[pairs[:, 1]]).any(axis=1)]  # equal ones need no move
+    pairs = pairs[(v[pairs[:, 0]] != v[pairs[:, 1]]).any(axis=1)]  # bitwise twins already merge: no move
     if not len(pairs):
         return v, 0
     members, local = np.unique(pairs, return_inverse=True)
     group = pieces_of(len(members), np.zeros((0, 3), np.int64), local.reshape(-1, 2))
     first = np.full(group.max() + 1, len(v), np.int64)
-    np.minimum.at(first, group, members)  # members are sorted: the lowest index of each group
+    np.minimum.at(first, group, members)  # the lowest index of each group
     out = v.copy()
     out[members] = v[first[group]]
     return out, int(np.count_nonzero((out[members] != v[members]).any(axis=1)))

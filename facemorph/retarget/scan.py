@@ -39,6 +39,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -47,6 +48,9 @@ from ..memory import ordinary_pages
 from ..meshio import inspect_mesh, pieces_of, snap_close_vertices
 from ..validation import as_array, check_faces, check_vertices
 from .transfer import DeformationTransfer, TransferReport
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +137,7 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
     return _prepare(vertices, faces)[:3]
 
 
-def _prepare(vertices: ArrayLike, faces: ArrayLike, tree=None):
+def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None):
     """:func:`prepare_target`, and the connected piece of each solve-mesh vertex (n',); ``tree`` a
     KD-tree of the vertices if one is at hand."""
     import pymeshlab as ml
