@@ -971,6 +971,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="facemorph: %(message)s", stream=sys.stderr)
+    from .memory import ordinary_pages
     from .models import ModelsMissingError
 
     previous = _interrupt_on_sigterm()
@@ -980,7 +981,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name in OUTPUT_ARGS:
             if getattr(args, name, None):
                 _make_parent(Path(getattr(args, name)))
-        return func(args)
+        # a verb's large arrays (a scan's rig is gigabytes) without NumPy's huge-page advice, whose
+        # first touch waits for memory compaction (facemorph.memory)
+        with ordinary_pages():
+            return func(args)
     except (UserError, ValueError, ModelsMissingError, OSError) as exc:
         print(f"facemorph {args.verb}: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR

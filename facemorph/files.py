@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import tempfile
 from collections.abc import Iterator, Mapping, Sequence
@@ -10,6 +11,11 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: The most array bytes :func:`save_npz` compresses (larger ones are stored: deflate is ~70 MB/s).
+COMPRESS_MAX_BYTES = 256 * 2**20
 
 
 def _plain_mode() -> int:
@@ -76,10 +82,21 @@ def write_rows(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
 
 
 def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed: bool = True) -> Path:
-    """Save ``arrays`` to ``path`` atomically. Strings are stored as unicode arrays (no pickle)."""
+    """Save ``arrays`` to ``path`` atomically. Strings are stored as unicode arrays (no pickle).
+
+    ``compressed`` (zip deflate) holds only up to :data:`COMPRESS_MAX_BYTES` of arrays: deflate runs
+    at ~70 MB/s on one core, so a scan-size rig (2.1 GB at 1.7 M vertices) is stored as it is (3 s
+    instead of 37 s; about twice the size). ``np.load`` reads both alike.
+    """
     path = Path(path)
+    data = {k: np.asarray(v) for k, v in arrays.items()}
+    size = sum(a.nbytes for a in data.values())
+    if compressed and size > COMPRESS_MAX_BYTES:
+        log.info("%s: %.1f GB of arrays stored uncompressed (deflate would take about %.0f s)", path.name,
+                 size / 1e9, size / 70e6)
+        compressed = False
     with atomic_write(path) as fh:
-        (np.savez_compressed if compressed else np.savez)(fh, **{k: np.asarray(v) for k, v in arrays.items()})
+        (np.savez_compressed if compressed else np.savez)(fh, **data)
     return path
 
 

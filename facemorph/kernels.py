@@ -6,6 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 
+def parallel_numba():
+    """numba, with its threading layer chosen quietly (the TBB some wheels bring is too old for numba)."""
+    import numba
+
+    if numba.config.THREADING_LAYER == "default":
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    return numba
+
+
 def warm_up() -> None:
     """Compile, or load from the disk cache, every numba kernel of the library."""
     from .blendshapes.bpp import warm_up as bpp_warm_up
@@ -17,7 +26,9 @@ def warm_up() -> None:
     from .retarget.scan import gather
 
     gather(np.arange(1), np.zeros((1, 3), np.int64), np.full((1, 3), 1 / 3), np.zeros((1, 2, 3)), 1)
-    from .render import _compiled_fill
+    from .render import VertexNormals, _compiled_fill
+
+    VertexNormals(np.array([[0, 1, 2]]), 3)(np.eye(3))
 
     img, zbuf = np.zeros((4, 4, 3)), np.full((4, 4), np.inf)
     _compiled_fill()(np.array([[0.0, 0.0], [0.0, 3.0], [3.0, 0.0]]), np.ones(3), np.array([[0, 1, 2]], np.int64),

@@ -30,6 +30,8 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
+from .validation import check_faces, check_vertices
+
 log = logging.getLogger(__name__)
 
 #: The error scale's top, as a multiple of the generation threshold: a miss at the threshold is mid-scale.
@@ -124,13 +126,61 @@ def look_at(eye: NDArray[np.float64], centre: NDArray[np.float64], up: NDArray[n
     return np.stack([r, u, -f])
 
 
+class VertexNormals:
+    """Area-weighted unit vertex normals of any number of shapes of one triangle mesh: the vertex ->
+    triangle incidence is built once, each call is one compiled pass over the vertices (both cores;
+    0.1 s at 1.7 M vertices, where the one-call NumPy sum took 1 s). A vertex on no triangle gets
+    (0, 0, 0).
+
+    Parameters
+    ----------
+    faces : (m, 3) int64 triangles; ``n_vertices`` the vertex count of the shapes to come.
+    """
+
+    def __init__(self, faces: NDArray[np.integer], n_vertices: int) -> None:
+        f = check_faces("faces", faces, n_vertices)
+        corners = f.reshape(-1)
+        self.faces = np.ascontiguousarray(f)
+        self.n_vertices = int(n_vertices)
+        self.incident = (np.argsort(corners, kind="stable") // 3).astype(np.int64)
+        self.start = np.concatenate([[0], np.cumsum(np.bincount(corners, minlength=n_vertices))]).astype(np.int64)
+
+    def __call__(self, vertices: NDArray[np.floating]) -> NDArray[np.float64]:
+        """(n, 3) the normals of the shape ``vertices`` (n, 3) (any units)."""
+        v = np.ascontiguousarray(check_vertices("vertices", vertices, self.n_vertices, allow_nan=True))
+        out = np.empty_like(v)
+        _compiled_normals()(v, self.faces, self.start, self.incident, out)
+        return out
+
+
 def vertex_normals(v: NDArray[np.float64], f: NDArray[np.int64]) -> NDArray[np.float64]:
-    """Area-weighted unit vertex normals (n, 3)."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    """Area-weighted unit vertex normals (n, 3) of vertices ``v`` (n, 3) on triangles ``f`` (m, 3)."""
+    return VertexNormals(f, len(v))(v)
+
+
+@functools.cache
+def _compiled_normals():
+    """Per vertex, the sum of its triangles' cross products, normalised (numba, disk-cached)."""
+    from .kernels import parallel_numba
+
+    numba = parallel_numba()
+
+    @numba.njit(parallel=True, cache=True)
+    def normals(v, faces, start, incident, out):  # pragma: no cover - compiled
+        for i in numba.prange(len(start) - 1):
+            sx = sy = sz = 0.0
+            for p in range(start[i], start[i + 1]):
+                t = incident[p]
+                a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+                ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+                wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+                sx += uy * wz - uz * wy
+                sy += uz * wx - ux * wz
+                sz += ux * wy - uy * wx
+            norm = max(np.sqrt(sx * sx + sy * sy + sz * sz), 1e-12)
+            out[i, 0], out[i, 1], out[i, 2] = sx / norm, sy / norm, sz / norm
+
+    return normals
 
 
 def project_points(points: NDArray[np.floating], size: tuple[int, int], eye: NDArray[np.floating],

@@ -77,6 +77,16 @@ def test_glb_validates_and_round_trips(tmp_path):
     assert np.allclose(Rotation.from_quat(back["rotation"][ok]).as_matrix(), s.pose[ok, :3, :3], atol=1e-5)
 
 
+def test_a_glb_over_the_formats_4_gib_is_refused_and_nothing_is_written(tmp_path, monkeypatch):
+    from facemorph.export import gltf
+
+    s = _session()
+    monkeypatch.setattr(gltf, "GLB_MAX_BYTES", 10_000)  # this rig's GLB is larger
+    with pytest.raises(ValueError, match="4 GiB"):
+        write_glb(tmp_path / "big.glb", s.model)
+    assert list(tmp_path.iterdir()) == []  # no GLB, no temporary file left
+
+
 def test_gltf_json_validates_and_reads_back(tmp_path):
     s = _session()
     path = write_glb(tmp_path / "take.gltf", s.model, s.weights, s.timestamps, s.pose)

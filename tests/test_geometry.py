@@ -163,3 +163,30 @@ def test_rigid_region_is_stable_on_real_clips(shared_data, tracker):
         m = res.metric[res.found][:, rigid]
         std_mm = 10 * np.sqrt(((m - m.mean(axis=0)) ** 2).sum(axis=2).mean(axis=0))
         assert float(np.median(std_mm)) <= RIGID_STD_MM, clip.name
+
+
+def test_vertex_normals_are_the_area_weighted_sum_of_their_triangles():
+    from facemorph.render import VertexNormals, vertex_normals
+
+    # analytic: a counter-clockwise triangle in the xy-plane faces +z; a vertex on no triangle gets 0
+    tri = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]])
+    assert np.allclose(vertex_normals(tri, np.array([[0, 1, 2]])), [[0, 0, 1]] * 3 + [[0, 0, 0]])
+    # the obvious oracle on a real mesh, and a second shape through the same precomputed incidence
+    face = load_canonical_face()
+    v, f = face.vertices, face.faces
+
+    def oracle(x):
+        fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+        n = np.zeros_like(x)
+        for t, tri_ in enumerate(f):
+            n[tri_] += fn[t]
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    normals = VertexNormals(f, len(v))
+    moved = v + 0.3 * np.sin(v[:, [1, 2, 0]])
+    for shape in (v, moved):
+        assert np.allclose(normals(shape), oracle(shape), atol=1e-12)
+    with pytest.raises(ValueError, match="vertices"):
+        normals(v[:-1])
+    with pytest.raises(ValueError, match="faces"):
+        VertexNormals(f, 10)

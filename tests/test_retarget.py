@@ -97,6 +97,24 @@ def test_transfer_validates_its_input(source, dense):
         DeformationTransfer(*dense, np.arange(468), source.neutral).transfer(np.zeros((1, 10, 3)))
 
 
+@pytest.mark.parametrize("kind", ["triangles", "quads", "slashes", "mixed"])
+def test_obj_faces_read_as_the_line_by_line_reading_gives(tmp_path, kind):
+    from facemorph.meshio import read_obj
+
+    rng = np.random.default_rng(5)
+    sizes = {"triangles": [3], "quads": [4], "slashes": [3], "mixed": [3, 4, 5]}[kind]
+    polygons = [rng.choice(50, size=rng.choice(sizes), replace=False) for _ in range(200)]
+    lines = [f"v {x} {y} {z}" for x, y, z in rng.normal(size=(50, 3))]
+    for poly in polygons:
+        corners = [f"{i + 1}/{i + 1}/{i + 1}" if kind == "slashes" else str(i + 1) for i in poly]
+        lines.append("f " + " ".join(corners))
+    path = tmp_path / "m.obj"
+    path.write_text("\n".join(lines) + "\n")
+    # the oracle: each polygon fanned from its first corner, in file order
+    expected = [[poly[0], poly[i], poly[i + 1]] for poly in polygons for i in range(1, len(poly) - 1)]
+    assert np.array_equal(read_obj(path)[1], np.asarray(expected))
+
+
 def test_messy_mesh_from_a_file_keeps_its_vertex_order(tmp_path, source, dense):
     """Quads, a duplicate vertex (a UV seam), a degenerate face and a stray component."""
     v, f = dense

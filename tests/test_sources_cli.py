@@ -113,6 +113,21 @@ def test_npz_round_trip_and_refuses_pickles(tmp_path):
         load_npz(tmp_path / "trunc.npz")
 
 
+def test_large_npz_are_stored_small_ones_compressed(tmp_path, monkeypatch):
+    import zipfile
+
+    from facemorph import files
+
+    x = np.zeros((1000, 3))
+    save_npz(tmp_path / "small.npz", {"x": x})
+    monkeypatch.setattr(files, "COMPRESS_MAX_BYTES", x.nbytes - 1)  # x is now "large"
+    save_npz(tmp_path / "large.npz", {"x": x})
+    kinds = {name: {i.compress_type for i in zipfile.ZipFile(tmp_path / name).infolist()}
+             for name in ("small.npz", "large.npz")}
+    assert kinds == {"small.npz": {zipfile.ZIP_DEFLATED}, "large.npz": {zipfile.ZIP_STORED}}
+    assert np.array_equal(load_npz(tmp_path / "large.npz")["x"], x)
+
+
 def test_cli_landmarks_on_a_clip(tmp_path, astronaut, capsys):
     clip = tmp_path / "clip.mp4"
     _write_clip(clip, astronaut, frames=10)

@@ -15,14 +15,18 @@ viewer (the face frame already is). Frames without a face hold the last pose, we
 
 from __future__ import annotations
 
+import shutil
+import struct
+import tempfile
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..blendshapes.model import BlendshapeModel
 from ..files import atomic_write
-from ..render import vertex_normals
+from ..render import VertexNormals
 from .animation import gaze_quaternions, pose_tracks, weight_track
 from .material import Material, skin_material
 
@@ -30,19 +34,48 @@ CM_TO_M = 0.01
 INTERPOLATIONS = ("LINEAR", "STEP")
 
 
-class _Blob:
-    """The GLB binary chunk, 4-byte aligned views."""
+#: GLB's lengths are 32-bit: a file holds at most this many bytes.
+GLB_MAX_BYTES = 2**32 - 1
 
-    def __init__(self) -> None:
-        self.data = bytearray()
+
+class _Blob:
+    """The GLB binary chunk, 4-byte aligned views, written as it grows to an unnamed temporary file
+    beside the output: a scan-size rig's chunk is gigabytes, and no copy of it is held in memory."""
+
+    def __init__(self, folder: Path) -> None:
+        self.file = tempfile.TemporaryFile(dir=folder)
+        self.size = 0
 
     def add(self, array: NDArray) -> tuple[int, int]:
-        while len(self.data) % 4:
-            self.data.append(0)
-        raw = np.ascontiguousarray(array).tobytes()
-        offset = len(self.data)
-        self.data.extend(raw)
-        return offset, len(raw)
+        pad = -self.size % 4
+        if pad:
+            self.file.write(b"\0" * pad)
+            self.size += pad
+        raw = np.ascontiguousarray(array)
+        offset = self.size
+        self.file.write(memoryview(raw.reshape(-1)).cast("B"))
+        self.size += raw.nbytes
+        return offset, raw.nbytes
+
+    def read(self) -> bytes:
+        self.file.seek(0)
+        return self.file.read()
+
+    def write_glb(self, fh: IO[bytes], json_text: str) -> None:
+        """The GLB container: header, the JSON chunk (space-padded), this binary chunk (zero-padded)."""
+        body = json_text.encode("utf-8")
+        body += b" " * (-len(body) % 4)
+        pad = -self.size % 4
+        total = 12 + 8 + len(body) + 8 + self.size + pad
+        if total > GLB_MAX_BYTES:
+            raise ValueError(f"model: a GLB holds at most 4 GiB (32-bit lengths); this one needs {total / 2**30:.1f} "
+                             "GiB: fewer shapes or vertices, or USD")
+        fh.write(struct.pack("<4sII", b"glTF", 2, total))
+        fh.write(struct.pack("<I4s", len(body), b"JSON") + body)
+        fh.write(struct.pack("<I4s", self.size + pad, b"BIN\0"))
+        self.file.seek(0)
+        shutil.copyfileobj(self.file, fh, 16 * 2**20)
+        fh.write(b"\0" * pad)
 
 
 #: Eye node names, in facemorph.gaze's eye order (the subject's left, then right).
@@ -69,7 +102,8 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
 
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
-    blob = _Blob()
+    path = Path(path)
+    blob = _Blob(path.parent)
     gltf = g.GLTF2(asset=g.Asset(generator="facemorph", version="2.0"), scene=0)
     ARRAY, ELEMENT = 34962, 34963
 
@@ -86,13 +120,15 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
 
     v = (model.neutral * CM_TO_M).astype(np.float32)
     pos = accessor(v, g.VEC3, g.FLOAT, ARRAY, minmax=True)
-    base_normals = vertex_normals(model.neutral, model.faces)
+    normals = VertexNormals(model.faces, model.n_vertices)
+    base_normals = normals(model.neutral)
     nrm = accessor(base_normals.astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
     idx = accessor(model.faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
     targets = []
-    for d in model.effective_deltas():
+    for j in range(model.n_shapes):  # one effective shape at a time: a scan's k x n x 3 is gigabytes
+        d = model.group_weights[model.shape_group[j]][:, None] * model.deltas[j]
         # each shape's normals too (as NORMAL deltas): a viewer then shades the expression, not the neutral
-        dn = (vertex_normals(model.neutral + d, model.faces) - base_normals).astype(np.float32)
+        dn = (normals(model.neutral + d) - base_normals).astype(np.float32)
         targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True),
                         "NORMAL": accessor(dn, g.VEC3, g.FLOAT, ARRAY)})
     attributes = g.Attributes(POSITION=pos, NORMAL=nrm)
@@ -152,16 +188,16 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
                                                         target=g.AnimationChannelTarget(node=2 + e, path="rotation")))
         if anim.channels:
             gltf.animations.append(anim)
-    gltf.buffers.append(g.Buffer(byteLength=len(blob.data)))
-    gltf.set_binary_blob(bytes(blob.data))
-    path = Path(path)
-    if path.suffix.lower() == ".gltf":  # JSON with the buffer embedded as a data URI
-        gltf.convert_buffers(g.BufferFormat.DATAURI)
-        with atomic_write(path, "w") as fh:
-            fh.write(gltf.gltf_to_json())
-        return path
-    with atomic_write(path) as fh:
-        fh.write(b"".join(gltf.save_to_bytes()))
+    gltf.buffers.append(g.Buffer(byteLength=blob.size))
+    with blob.file:
+        if path.suffix.lower() == ".gltf":  # JSON with the buffer embedded as a data URI
+            gltf.set_binary_blob(blob.read())
+            gltf.convert_buffers(g.BufferFormat.DATAURI)
+            with atomic_write(path, "w") as fh:
+                fh.write(gltf.gltf_to_json())
+            return path
+        with atomic_write(path) as fh:
+            blob.write_glb(fh, gltf.gltf_to_json(separators=(",", ":"), indent=None))
     return path
 
 

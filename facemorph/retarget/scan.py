@@ -315,36 +315,37 @@ class ProxyMap:
 
 @functools.cache
 def _gather_kernel():
-    """out[i] = sum_c weight[i, c] * values[corner[i, c]], rows in parallel (numba, disk-cached)."""
-    import numba
+    """out[:, i] = sum_c weight[i, c] * values[:, corner[i, c]], rows in parallel (numba, disk-cached)."""
+    from ..kernels import parallel_numba
 
-    if numba.config.THREADING_LAYER == "default":  # the TBB some wheels bring is too old for numba: quiet
-        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    numba = parallel_numba()
 
     @numba.njit(parallel=True, cache=True, fastmath=False)
     def gather(rows, corner, weight, values, out):  # pragma: no cover - compiled
-        width = values.shape[1]
+        k = out.shape[0]
         for j in numba.prange(len(rows)):
             i = rows[j]
             a, b, c = corner[j, 0], corner[j, 1], corner[j, 2]
             wa, wb, wc = weight[j, 0], weight[j, 1], weight[j, 2]
-            for col in range(width):
-                out[i, col] = wa * values[a, col] + wb * values[b, col] + wc * values[c, col]
+            for s in range(k):
+                for x in range(3):
+                    col = 3 * s + x
+                    out[s, i, x] = wa * values[a, col] + wb * values[b, col] + wc * values[c, col]
 
     return gather
 
 
 def gather(rows: NDArray[np.int64], corner: NDArray[np.int64], weight: NDArray[np.float64],
            values: NDArray[np.float64], n_rows: int) -> NDArray[np.float64]:
-    """(k, n_rows, 3): rows ``rows`` the barycentric interpolation of per-proxy-vertex values (k, p, 3)
-    at ``corner`` with ``weight`` (len(rows), 3); the other rows zero. A (k, n, 3) view of an (n, k, 3)
-    array: no copy of the result, which is 2 GB for 53 shapes at 1.7 M vertices. Compiled, both cores:
-    3x faster than the sparse product here."""
+    """(k, n_rows, 3) contiguous: rows ``rows`` the barycentric interpolation of per-proxy-vertex values
+    (k, p, 3) at ``corner`` with ``weight`` (len(rows), 3); the other rows zero. Written in place in
+    the model's layout (2 GB for 53 shapes at 1.7 M vertices: a transposing copy afterwards took 9 s).
+    Compiled, both cores: 3x faster than the sparse product here."""
     k, p = values.shape[:2]
-    flat = np.ascontiguousarray(values.transpose(1, 0, 2)).reshape(p, 3 * k)
-    out = np.zeros((n_rows, 3 * k)) if len(rows) < n_rows else np.empty((n_rows, 3 * k))
+    flat = np.ascontiguousarray(values.transpose(1, 0, 2)).reshape(p, 3 * k)  # each corner's k shapes together
+    out = np.zeros((k, n_rows, 3)) if len(rows) < n_rows else np.empty((k, n_rows, 3))
     _gather_kernel()(rows, corner, weight, flat, out)
-    return out.reshape(n_rows, k, 3).transpose(1, 0, 2)
+    return out
 
 
 def _tree(points: NDArray[np.float64]):
