@@ -33,8 +33,8 @@ def test_five_minute_capture_has_bounded_memory_model_and_file():
     assert 0 < res["shapes"] <= res["max_shapes"]
     assert res["rms_mm_median"] < 1.0
     # From minute 3 to 5 (3,600 frames) memory grows by the session's rows (~1 MB blocks) and the
-    # allocator's steps (6-9 MB, once or not at all: when they come depends on the heap the start-up
-    # left; measured 0.2-10 MB), and over 15 minutes by less than the session's own rows (6-18 MB);
+    # allocator's one step (5-9 MB, somewhere in minutes 1-5: inside this window or not; measured
+    # 0.1-10 MB), and over 15 minutes by less than the session's own rows (6-18 MB);
     # a leak of one landmark frame a frame (11 kB) would add 40 MB.
     assert res["rss_growth_mb_late"] < 20.0, res["rss_marks"]
     # the file is O(frames x shapes), no landmark meshes unless asked for
