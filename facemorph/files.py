@@ -85,7 +85,7 @@ def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed
     """Save ``arrays`` to ``path`` atomically. Strings are stored as unicode arrays (no pickle).
 
     ``compressed`` (zip deflate) holds only up to :data:`COMPRESS_MAX_BYTES` of arrays: deflate runs
-    at ~70 MB/s on one core, so a scan-size rig (2.1 GB at 1.7 M vertices) is stored as it is (3 s
+    at ~70 MB/s on one core, so a scan-size rig (2.3 GB at 1.7 M vertices) is stored as it is (8 s
     instead of 37 s; about twice the size). ``np.load`` reads both alike.
     """
     path = Path(path)
