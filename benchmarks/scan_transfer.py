@@ -34,6 +34,7 @@ from retarget import errors, farthest_points
 
 CACHE = Path(__file__).resolve().parent / ".cache"
 BLINKS = ("eyeBlink_L", "eyeBlink_R")
+ORACLE_NEIGHBOURS = 16
 
 
 def ict_cached(shared: Path) -> dict[str, np.ndarray]:
@@ -75,6 +76,25 @@ def child(levels: int, mode: str, proxy_size: int) -> dict:
     return out
 
 
+def local_oracle(neutral: np.ndarray, deltas: np.ndarray, corr: np.ndarray, k: int = ORACLE_NEIGHBOURS) -> np.ndarray:
+    """(s, n, 3) on the face region, zero elsewhere: each face-region vertex's deltas as the least-squares
+    mix of its ``k`` nearest correspondences' deltas, the weights fitted to the true shapes themselves
+    (all 53, three coordinates each). Not a method (it reads the answer): a bound on what any transfer
+    that mixes nearby correspondences linearly can reach from these samples."""
+    from scipy.spatial import cKDTree
+
+    corr = np.unique(corr)
+    _, nn = cKDTree(neutral[corr]).query(neutral[:FACE_REGION], k=k)
+    s = len(deltas)
+    a = deltas[:, corr][:, nn].transpose(1, 0, 3, 2).reshape(FACE_REGION, 3 * s, k)
+    y = deltas[:, :FACE_REGION].transpose(1, 0, 2).reshape(FACE_REGION, 3 * s)
+    out = np.zeros_like(deltas)
+    for i in range(FACE_REGION):
+        w = np.linalg.lstsq(a[i], y[i], rcond=None)[0]
+        out[:, i] = (a[i] @ w).reshape(s, 3)
+    return out
+
+
 def motion_rows(shared: Path) -> list[dict]:
     """Biharmonic against gradient (deformation) transfer onto the 26 k ICT head, with two sources:
     468 farthest-point samples (no triangles: biharmonic only), and ICT sampled in the captured
@@ -97,9 +117,13 @@ def motion_rows(shared: Path) -> list[dict]:
             d["neutral"], d["faces"], fps, d["neutral"][fps]).transfer(d["deltas"][:, fps]),
         "biharmonic, the 468-vertex face topology": lambda: DeformationTransfer(
             d["neutral"], d["faces"], canon, d["neutral"][canon]).transfer(d["deltas"][:, canon]),
+        "biharmonic with a hard edge (falloff 1), the 468-vertex face topology": lambda: DeformationTransfer(
+            d["neutral"], d["faces"], canon, d["neutral"][canon], falloff=1.0).transfer(d["deltas"][:, canon]),
         "gradient (Sumner-Popovic), the 468-vertex face topology": lambda: GradientTransfer(
             d["neutral"], d["faces"], canon, d["neutral"][canon], faces, np.arange(468)).transfer(
             d["deltas"][:, canon]),
+        f"oracle: {ORACLE_NEIGHBOURS} nearest correspondences mixed by weights fitted to the truth, the "
+        "468-vertex face topology": lambda: local_oracle(d["neutral"], d["deltas"], canon),
     }
     rows = []
     for label, fn in runs.items():

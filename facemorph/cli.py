@@ -534,9 +534,12 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     si, ti, info = _correspondences(args, source, tv, tf)
     far_distance = None if args.far_distance is None else float(args.far_distance)
     proxy = args.proxy if args.proxy in ("auto", "off") else _proxy_size(args.proxy)
-    if args.method == "gradient" and (args.proxy != "auto" or args.order != 2 or args.far != "still"):
-        raise UserError("--method gradient: --proxy, --order and --far belong to the biharmonic solve")
+    if args.method == "gradient" and (args.proxy != "auto" or args.order != 2 or args.far != "still"
+                                      or args.falloff is not None):
+        raise UserError("--method gradient: --proxy, --order, --far and --falloff belong to the biharmonic solve")
     extra = {"order": args.order, "far": args.far, "proxy": proxy} if args.method == "biharmonic" else {}
+    if args.falloff is not None:
+        extra["falloff"] = args.falloff
     model, dt = transfer_model(source, tv, tf, si, ti, method=args.method, far_distance=far_distance, **extra)
     out = model.save(args.output)
     written = [str(out)]
@@ -545,8 +548,8 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     rep = dt.report
     summary = {"written": written, "shapes": model.n_shapes, "target_vertices": model.n_vertices,
                "target_units": units, "correspondences": info, "constrained": rep.n_constrained,
-               "far": rep.n_far, "free": rep.n_free, "factor_seconds": round(rep.factor_seconds, 3),
-               "mesh": rep.mesh.summary()}
+               "far": rep.n_far, "free": rep.n_free, "fading": rep.n_fading,
+               "factor_seconds": round(rep.factor_seconds, 3), "mesh": rep.mesh.summary()}
     cleaning = getattr(dt, "cleaning", None)
     if cleaning is not None:
         summary.update({"cleaning": cleaning.as_dict(), "proxy_vertices": dt.proxy_vertices})
@@ -841,6 +844,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vertices out of the correspondences' reach: stay still or move rigidly")
     p.add_argument("--far-distance", type=float, default=None,
                    help="reach of the correspondences, cm (default: 6 x their median spacing)")
+    p.add_argument("--falloff", type=float, default=None,
+                   help="the motion fades out from --far-distance to this many times it (default 2; 1: a hard edge)")
     p.add_argument("-o", "--output", required=True, help="output model .npz")
     p.add_argument("--glb", default=None, help="also write the transferred rig as GLB")
     p.add_argument("--method", default="biharmonic", choices=("biharmonic", "gradient"),

@@ -86,6 +86,52 @@ def test_far_components_stay_still_or_move_rigidly(source, dense):
     assert np.abs(rigid[0, len(v):] - shift[0, 0]).max() < 1e-6
 
 
+def _half_face(dense):
+    """Correspondences on the subject's right half only (x < -1 cm): the other half is out of reach at
+    every distance; returns the constrained vertices and each vertex's distance to them (cm)."""
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(dense[0][:468, 0] < -1.0)
+    return idx, cKDTree(dense[0][idx]).query(dense[0])[0]
+
+
+def _biharmonic_energy(v, f, x):
+    """x^T L M^-1 L x summed over the coordinates of x (n, 3): the smoothness the transfer minimises."""
+    import igl
+
+    lap = -igl.cotmatrix(v, f)
+    mass = np.asarray(igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_VORONOI).diagonal())
+    lx = lap @ x
+    return float(np.sum(lx * lx / mass[:, None]))
+
+
+def test_motion_fades_out_between_far_distance_and_its_falloff(source, dense):
+    idx, dist = _half_face(dense)
+    shift = np.broadcast_to([0.0, 0.5, 0.0], (1, len(idx), 3))
+    kw = {"far_distance": 1.5}
+    wall = DeformationTransfer(*dense, idx, source.neutral[idx], falloff=1.0, **kw)
+    fade = DeformationTransfer(*dense, idx, source.neutral[idx], falloff=2.0, **kw)
+    assert wall.report.n_fading == 0 and fade.report.n_fading > 0
+    hard, soft = wall.transfer(shift)[0], fade.transfer(shift)[0]
+    assert np.abs(hard[dist > 1.5]).max() == 0.0  # the hard edge: nothing moves beyond the reach
+    assert np.abs(soft[dist > 3.0]).max() == 0.0  # the fade's end
+    band = (dist > 1.6) & (dist < 2.9)
+    assert (np.linalg.norm(soft[band], axis=1) > 1e-3).mean() > 0.9  # inside the fade, motion left
+    assert np.abs(soft[idx] - shift[0]).max() < SOLVE_CM  # the constraints still hold exactly
+    # the hard edge's field is feasible for the fade's problem, at no pull: the fade is never less smooth
+    assert _biharmonic_energy(*dense, soft) <= _biharmonic_energy(*dense, hard)
+    # and the fade goes down with distance: mean motion per 0.3 cm ring
+    rings = [np.linalg.norm(soft[(dist > a) & (dist <= a + 0.3)], axis=1).mean() for a in np.arange(1.5, 3.0, 0.3)]
+    assert np.all(np.diff(rings) < 0), rings
+
+
+def test_the_fade_pulls_toward_the_rigid_motion_in_rigid_mode(source, dense):
+    idx, _ = _half_face(dense)
+    shift = np.broadcast_to([0.3, -0.2, 0.4], (1, len(idx), 3))  # a pure translation of every constraint
+    out = DeformationTransfer(*dense, idx, source.neutral[idx], far="rigid", far_distance=1.5).transfer(shift)
+    assert np.abs(out[0] - shift[0, 0]).max() < 1e-6  # constraints, fade and far all follow it
+
+
 def test_transfer_validates_its_input(source, dense):
     with pytest.raises(ValueError, match="target_index"):
         DeformationTransfer(*dense, np.array([0, 1, 10**7]), source.neutral[:3])
@@ -93,6 +139,11 @@ def test_transfer_validates_its_input(source, dense):
         DeformationTransfer(*dense, np.arange(468), source.neutral, order=5)
     with pytest.raises(ValueError, match="far"):
         DeformationTransfer(*dense, np.arange(468), source.neutral, far="wobble")
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="falloff: expected a finite number >= 1"):
+            DeformationTransfer(*dense, np.arange(468), source.neutral, falloff=bad)
+    with pytest.raises(ValueError, match="far_distance: expected > 0"):
+        DeformationTransfer(*dense, np.arange(468), source.neutral, far_distance=0.0)
     with pytest.raises(ValueError, match="deltas"):
         DeformationTransfer(*dense, np.arange(468), source.neutral).transfer(np.zeros((1, 10, 3)))
 
@@ -297,6 +348,14 @@ def test_cli_transfer_match_retarget(tmp_path, source, dense, capsys):
                  "--glb", str(tmp_path / "t.glb"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["target_units"] == "m" and summary["shapes"] == source.n_shapes
+    assert summary["fading"] >= 0 and summary["free"] >= summary["fading"]
+    for flags, message in ((["--falloff", "0.5"], "falloff: expected a finite number >= 1"),
+                           (["--method", "gradient", "--falloff", "2"], "--falloff belong to the biharmonic")):
+        assert main(["transfer", str(model_path), "--target", str(mesh), "--auto", "-o", str(tmp_path / "x.npz"),
+                     *flags]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x.npz").exists()
     rig = load_rig(tmp_path / "t.npz")
     assert rig.n_vertices == len(dense[0]) and np.ptp(rig.neutral[:, 1]) > 10  # now in cm
     assert main(["match", str(model_path), "--target-model", str(tmp_path / "t.npz"), "-o",

@@ -425,7 +425,7 @@ class ProxyTransfer:
         self.setup_seconds = time.perf_counter() - t0
         rpt = self._dt.report
         self.report = TransferReport(rep, rpt.n_constrained, rpt.n_far, rpt.n_free, rpt.scale, rpt.far_distance,
-                                     self.setup_seconds)
+                                     self.setup_seconds, rpt.n_fading)
         log.info("scan transfer: prepared in %.1f s, proxy of %d vertices in %.1f s, solve set up in %.1f s, "
                  "mapped back in %.1f s; correspondences moved %.3g target units to the proxy (median)",
                  self.cleaning.seconds, len(pv), self.decimate_seconds, self.solve_seconds, self.map_seconds,

@@ -17,10 +17,13 @@ three coordinates go in one right-hand side).
 
 Vertices the correspondences cannot reach stay still (``far="still"``) or follow the best rigid motion
 of the constrained points (``far="rigid"``): whole components without a correspondence (eyeballs,
-teeth, a stray part), unreferenced vertices, and vertices farther than ``far_cm`` from every
-correspondence (the back of the head). Duplicate vertices (a UV seam) are solved once and share the
-result; degenerate triangles are left out of the Laplacian. The target's vertex order and count are
-never changed.
+teeth, a stray part), unreferenced vertices, and vertices farther than ``falloff x far_distance`` from
+every correspondence (the back of the head). Between ``far_distance`` and that, the motion fades out:
+those vertices stay free but are pulled toward their far value with a weight rising smoothly from
+zero (a hard wall at ``far_distance`` bends the field sharply there: 13.6% against 12.4% mean error
+on the ICT benchmark, ``benchmarks/scan_transfer.py``). Duplicate vertices (a UV seam) are solved
+once and share the result; degenerate triangles are left out of the Laplacian. The target's vertex
+order and count are never changed.
 """
 
 from __future__ import annotations
@@ -44,6 +47,13 @@ FAR_MODES = ("still", "rigid")
 #: Default reach of the correspondences on the target, as a multiple of their median spacing (the
 #: median distance from a correspondence to its nearest neighbour). Beyond it a vertex is "far".
 FAR_SPACINGS = 6.0
+#: Vertices between ``far_distance`` and ``FALLOFF x far_distance`` from the correspondences fade out
+#: (1: a hard wall at ``far_distance``).
+FALLOFF = 2.0
+#: The fade's full pull toward the far value, in units of ``mass / far_distance**4`` (the biharmonic
+#: energy's scale, so the fade does not depend on the mesh's units or density). Measured on the ICT
+#: benchmark: 10-300 all within 0.2 points of each other.
+FALLOFF_STIFFNESS = 30.0
 
 
 @dataclass(frozen=True)
@@ -57,6 +67,7 @@ class TransferReport:
     scale: float  # target units per source unit
     far_distance: float  # target units
     factor_seconds: float
+    n_fading: int = 0  # free nodes between far_distance and falloff x far_distance
 
 
 def solve_nodes(rep: MeshReport, faces: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64],
@@ -113,14 +124,16 @@ class DeformationTransfer:
         facemorph model). Used for the similarity source -> target.
     order : 1 (harmonic) or 2 (biharmonic).
     far : "still" or "rigid", for the vertices the correspondences do not reach.
-    far_distance : target units; vertices farther than this from every correspondence are "far".
-        Default ``FAR_SPACINGS`` x the median spacing of the correspondences; ``inf`` turns it off.
+    far_distance : target units; vertices farther than this from every correspondence fade out, and
+        beyond ``falloff`` times it they are "far". Default ``FAR_SPACINGS`` x the median spacing of the
+        correspondences; ``inf`` turns it off.
+    falloff : >= 1, where the fade ends, in multiples of ``far_distance`` (1: no fade, a hard edge).
     """
 
     @ordinary_pages()
     def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
                  source_points: ArrayLike, order: int = 2, far: str = "still",
-                 far_distance: float | None = None) -> None:
+                 far_distance: float | None = None, falloff: float = FALLOFF) -> None:
         import igl
         import scipy.sparse as sp
         from scipy.spatial import cKDTree
@@ -138,6 +151,8 @@ class DeformationTransfer:
             raise ValueError(f"order: expected 1 (harmonic), 2 (biharmonic) or 3 (triharmonic), got {order!r}")
         if far not in FAR_MODES:
             raise ValueError(f"far: expected one of {FAR_MODES}, got {far!r}")
+        if not np.isfinite(falloff) or falloff < 1:
+            raise ValueError(f"falloff: expected a finite number >= 1 (multiples of far_distance), got {falloff!r}")
         self.n = len(v)
         self._v = v
         self.order, self.far = order, far
@@ -163,24 +178,35 @@ class DeformationTransfer:
         reached = np.isin(comp, rep.component[nodes[cnodes]])
         cpos = vn[cnodes]
         self.far_distance = float(default_far_distance(cpos) if far_distance is None else far_distance)
+        if self.far_distance <= 0:
+            raise ValueError(f"far_distance: expected > 0 target units, got {self.far_distance!r}")
         dist = cKDTree(cpos).query(vn)[0]
-        far_nodes = np.flatnonzero((~reached) | (dist > self.far_distance))
+        far_nodes = np.flatnonzero((~reached) | (dist > falloff * self.far_distance))
         far_nodes = np.setdiff1d(far_nodes, cnodes)
         self._cnodes, self._far_nodes = cnodes, far_nodes
         self._nodes, self._local = nodes, local
         known = np.concatenate([cnodes, far_nodes]).astype(np.int64)
 
         lap = -igl.cotmatrix(vn, faces)  # positive semi-definite
+        mass = np.asarray(igl.massmatrix(vn, faces, igl.MASSMATRIX_TYPE_VORONOI).diagonal())
         q = lap
         if order > 1:
-            mass = igl.massmatrix(vn, faces, igl.MASSMATRIX_TYPE_VORONOI)
-            m_diag = np.asarray(mass.diagonal()).copy()
+            m_diag = mass.copy()
             m_diag[m_diag <= 0] = np.min(m_diag[m_diag > 0]) if (m_diag > 0).any() else 1.0
             step = sp.diags(1.0 / m_diag) @ lap
             for _ in range(order - 1):
                 q = q @ step
             q = 0.5 * (q + q.T)
-        q = q.tocsc()
+        # the fade: a pull sum_i w_i |x_i - far value|^2, w smoothstep from far_distance to its end
+        fade = np.zeros(len(nodes))
+        if falloff > 1 and np.isfinite(self.far_distance):
+            u = np.clip((dist - self.far_distance) / ((falloff - 1) * self.far_distance), 0.0, 1.0)
+            fade = FALLOFF_STIFFNESS / self.far_distance**4 * mass * u * u * (3 - 2 * u)
+            fade[cnodes] = 0.0
+            fade[far_nodes] = 0.0
+        fading = np.flatnonzero(fade > 0)
+        self._fading, self._fade = fading, fade[fading]
+        q = (q + sp.diags(fade)).tocsc() if len(fading) else q.tocsc()
         # isolated nodes (on no good face) have no energy: fix them with the far ones
         isolated = np.flatnonzero(np.asarray(abs(q).sum(axis=1)).ravel() == 0)
         isolated = np.setdiff1d(isolated, known)
@@ -195,9 +221,10 @@ class DeformationTransfer:
             raise ValueError("target mesh: the smoothness system could not be factorised (degenerate mesh?)")
         self._n_nodes = len(nodes)
         self.report = TransferReport(rep, len(cnodes), len(far_nodes), len(nodes) - len(known), self._scale,
-                                     self.far_distance, time.perf_counter() - t0)
-        log.info("transfer: %s; %d constrained, %d far, %d free nodes; factorised in %.2f s", rep.summary(),
-                 len(cnodes), len(far_nodes), self.report.n_free, self.report.factor_seconds)
+                                     self.far_distance, time.perf_counter() - t0, len(fading))
+        log.info("transfer: %s; %d constrained, %d far, %d free nodes (%d fading); factorised in %.2f s",
+                 rep.summary(), len(cnodes), len(far_nodes), self.report.n_free, len(fading),
+                 self.report.factor_seconds)
 
     @ordinary_pages()
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
@@ -210,7 +237,12 @@ class DeformationTransfer:
         if self.far == "rigid" and len(self._far_nodes):
             y_far = self._rigid_far(y_c.reshape(-1, k, 3)).reshape(len(self._far_nodes), k * 3)
         y = np.vstack([y_c, y_far])
-        z = igl.min_quad_with_fixed_solve(self._data, np.zeros((self._n_nodes, k * 3)), y, np.zeros((0, k * 3)))
+        b = np.zeros((self._n_nodes, k * 3))
+        if self.far == "rigid" and len(self._fading):  # the fade pulls toward the rigid motion
+            pos = self._v[self._nodes[self._fading]]
+            b[self._fading] = -self._fade[:, None] * self._rigid_at(y_c.reshape(-1, k, 3), pos).transpose(
+                1, 0, 2).reshape(len(pos), k * 3)
+        z = igl.min_quad_with_fixed_solve(self._data, b, y, np.zeros((0, k * 3)))
         out = nodes_to_vertices(np.asarray(z).reshape(self._n_nodes, k, 3), self.mesh, self._local)
         if self.far == "rigid" and len(self.mesh.unreferenced):
             unref = self.mesh.unreferenced
