@@ -564,8 +564,6 @@ def cmd_transfer(args: argparse.Namespace) -> int:
 def _write_target_glb(path: Path, model, target: str, units: str) -> Path:
     """The transferred rig as GLB, with the target's own UVs and texture when it has them (its
     vertices split at UV seams for glTF: said in the log)."""
-    from dataclasses import replace
-
     from .export import write_glb
     from .export.material import textured
     from .meshio import UNIT_TO_CM
@@ -575,13 +573,11 @@ def _write_target_glb(path: Path, model, target: str, units: str) -> Path:
     if tex is None:
         return write_glb(path, model)
     source, faces, uv = split_at_seams(model.faces, tex.corner_uv)
-    split = replace(model, neutral=model.neutral[source], faces=faces, group_weights=model.group_weights[:, source],
-                    deltas=model.deltas[:, source])
     if len(source) != model.n_vertices:
         log.info("GLB: the target's texture (%dx%d) and UVs carried; %d vertices in the GLB for the model's %d "
                  "(split at UV seams; the model keeps its own)", tex.image.shape[1], tex.image.shape[0], len(source),
                  model.n_vertices)
-    return write_glb(path, split, material=textured(tex.image, uv))
+    return write_glb(path, model, material=textured(tex.image, uv), seam_split=(source, faces))
 
 
 def _proxy_size(text: str) -> int:

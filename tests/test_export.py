@@ -87,6 +87,37 @@ def test_a_glb_over_the_formats_4_gib_is_refused_and_nothing_is_written(tmp_path
     assert list(tmp_path.iterdir()) == []  # no GLB, no temporary file left
 
 
+def test_a_glb_split_at_uv_seams_gathers_each_shape_and_shades_smoothly_across_them(tmp_path):
+    from facemorph.export.material import textured
+    from facemorph.render import vertex_normals
+    from facemorph.texture import split_at_seams
+
+    model = _session().model
+    corner = model.neutral[model.faces][:, :, :2] / 20 + 0.5  # a planar projection as UVs
+    left = model.neutral[model.faces][:, :, 0].mean(axis=1) < 0
+    corner[left] *= 0.5  # the left half on its own island: a seam down the middle
+    source, faces, uv = split_at_seams(model.faces, corner)
+    assert len(source) > model.n_vertices  # the seam's vertices twice
+    image = np.full((8, 8, 3), 200, np.uint8)
+    path = write_glb(tmp_path / "seams.glb", model, material=textured(image, uv), seam_split=(source, faces))
+    report = validate(path)
+    assert report["numErrors"] == 0, report["messages"]
+    back = read_glb(path)
+    assert np.array_equal(back["faces"], faces)
+    assert np.allclose(back["neutral"], model.neutral[source], atol=1e-5)
+    assert np.allclose(back["deltas"], model.effective_deltas()[:, source], atol=1e-5)
+    assert np.allclose(back["texcoords"], uv, atol=1e-6)
+    # the model's normals, not the split mesh's: both copies of a seam vertex shade alike
+    assert np.allclose(back["normals"], vertex_normals(model.neutral, model.faces)[source], atol=1e-6)
+    with pytest.raises(ValueError, match="seam_split: expected source"):
+        write_glb(tmp_path / "x.glb", model, seam_split=(source + model.n_vertices, faces))
+    with pytest.raises(ValueError, match="seam_split faces"):
+        write_glb(tmp_path / "x.glb", model, seam_split=(source, faces + len(source)))
+    with pytest.raises(ValueError, match=r"material\.texcoords"):
+        write_glb(tmp_path / "x.glb", model, material=textured(image, uv))
+    assert not (tmp_path / "x.glb").exists()
+
+
 def test_gltf_json_validates_and_reads_back(tmp_path):
     s = _session()
     path = write_glb(tmp_path / "take.gltf", s.model, s.weights, s.timestamps, s.pose)

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from ..blendshapes.model import BlendshapeModel
 from ..files import atomic_write
 from ..render import VertexNormals
+from ..validation import check_faces
 from .animation import gaze_quaternions, pose_tracks, weight_track
 from .material import Material, skin_material
 
@@ -85,20 +86,37 @@ EYE_NODES = ("leftEye", "rightEye")
 def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floating] | None = None,
               times: NDArray[np.floating] | None = None, pose: NDArray[np.floating] | None = None,
               interpolation: str = "LINEAR", gaze: NDArray[np.floating] | None = None,
-              eye_centres: NDArray[np.floating] | None = None, material: Material | None = None) -> Path:
+              eye_centres: NDArray[np.floating] | None = None, material: Material | None = None,
+              seam_split: tuple[NDArray[np.integer], NDArray[np.integer]] | None = None) -> Path:
     """Write a GLB: the model, and when ``weights`` (T, k) and ``times`` (T,) s are given, its animation.
 
     ``pose`` (T, 4, 4) face -> camera in cm animates the head node; ``gaze`` (T, 2, 2) radians with
     ``eye_centres`` (2, 3) cm (face frame) add the animated eye nodes. ``material``
     (facemorph.export.material; default the non-metallic skin) is the face's, with its texture
     embedded as PNG and TEXCOORD_0 when it has one.
+
+    ``seam_split`` ``(source (n',), faces (m, 3))`` (:func:`facemorph.texture.split_at_seams`): the
+    GLB's vertex ``i`` is the model's vertex ``source[i]``, on these faces (a vertex per (vertex, UV)
+    pair, as glTF needs). Each shape is gathered as it is written (no split copy of the model's deltas:
+    gigabytes at scan size), and normals are the model's own, so shading stays smooth across seams.
     """
     import pygltflib as g
 
     material = material or skin_material()
-    if material.texcoords is not None and len(material.texcoords) != model.n_vertices:
-        raise ValueError(f"material.texcoords: expected ({model.n_vertices}, 2) for the model's vertices, "
+    source, out_faces = np.arange(model.n_vertices), model.faces
+    if seam_split is not None:
+        source = np.asarray(seam_split[0])
+        if source.ndim != 1 or not np.issubdtype(source.dtype, np.integer) or (
+                len(source) and (source.min() < 0 or source.max() >= model.n_vertices)):
+            raise ValueError(f"seam_split: expected source (n',) integer indices into the model's "
+                             f"{model.n_vertices} vertices, got {source.dtype} {source.shape}")
+        out_faces = check_faces("seam_split faces", seam_split[1], len(source))
+    if material.texcoords is not None and len(material.texcoords) != len(source):
+        raise ValueError(f"material.texcoords: expected ({len(source)}, 2) for the GLB's vertices, "
                          f"got {np.shape(material.texcoords)}")
+
+    def take(a: NDArray) -> NDArray:
+        return a if seam_split is None else a[source]
 
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
@@ -118,18 +136,19 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
         gltf.accessors.append(acc)
         return len(gltf.accessors) - 1
 
-    v = (model.neutral * CM_TO_M).astype(np.float32)
+    v = (take(model.neutral) * CM_TO_M).astype(np.float32)
     pos = accessor(v, g.VEC3, g.FLOAT, ARRAY, minmax=True)
     normals = VertexNormals(model.faces, model.n_vertices)
     base_normals = normals(model.neutral)
-    nrm = accessor(base_normals.astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
-    idx = accessor(model.faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
+    nrm = accessor(take(base_normals).astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
+    idx = accessor(out_faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
     targets = []
     for j in range(model.n_shapes):  # one effective shape at a time: a scan's k x n x 3 is gigabytes
         d = model.group_weights[model.shape_group[j]][:, None] * model.deltas[j]
         # each shape's normals too (as NORMAL deltas): a viewer then shades the expression, not the neutral
-        dn = (normals(model.neutral + d) - base_normals).astype(np.float32)
-        targets.append({"POSITION": accessor((d * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY, minmax=True),
+        dn = take(normals(model.neutral + d) - base_normals).astype(np.float32)
+        targets.append({"POSITION": accessor((take(d) * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY,
+                                             minmax=True),
                         "NORMAL": accessor(dn, g.VEC3, g.FLOAT, ARRAY)})
     attributes = g.Attributes(POSITION=pos, NORMAL=nrm)
     pbr = g.PbrMetallicRoughness(baseColorFactor=[*map(float, material.base_colour), 1.0],
@@ -213,7 +232,7 @@ def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", 
 
 def read_glb(path: str | Path) -> dict[str, NDArray]:
     """Arrays back from a GLB (or .gltf) written by :func:`write_glb` (cm): neutral, deltas, faces,
-    names, times, weights, rotation (x, y, z, w), translation, with eyes ``eye_rotation`` (2, T, 4)
+    names, normals (n, 3) unit, times, weights, rotation (x, y, z, w), translation, with eyes ``eye_rotation`` (2, T, 4)
     and ``eye_centres`` (2, 3), ``material`` (a dict) and, when textured, ``texcoords`` (n, 2) and
     ``texture`` (h, w, 3) RGB uint8."""
     import pygltflib as g
@@ -239,6 +258,8 @@ def read_glb(path: str | Path) -> dict[str, NDArray]:
         "faces": read(prim.indices).astype(np.int64).reshape(-1, 3),
         "names": np.array(gltf.meshes[0].extras.get("targetNames", []), np.str_),
     }
+    if prim.attributes.NORMAL is not None:
+        out["normals"] = read(prim.attributes.NORMAL).astype(np.float64)
     if prim.attributes.TEXCOORD_0 is not None:
         out["texcoords"] = read(prim.attributes.TEXCOORD_0).astype(np.float64)
     if prim.material is not None:
