@@ -232,9 +232,9 @@ def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", 
 
 def read_glb(path: str | Path) -> dict[str, NDArray]:
     """Arrays back from a GLB (or .gltf) written by :func:`write_glb` (cm): neutral, deltas, faces,
-    names, normals (n, 3) unit, times, weights, rotation (x, y, z, w), translation, with eyes ``eye_rotation`` (2, T, 4)
-    and ``eye_centres`` (2, 3), ``material`` (a dict) and, when textured, ``texcoords`` (n, 2) and
-    ``texture`` (h, w, 3) RGB uint8."""
+    names, normals (n, 3) unit, times, weights, rotation (x, y, z, w), translation, with eyes
+    ``eye_rotation`` (2, T, 4) and ``eye_centres`` (2, 3), ``material`` (a dict) and, when textured,
+    ``texcoords`` (n, 2) and ``texture`` (h, w, 3) RGB uint8."""
     import pygltflib as g
 
     gltf = g.GLTF2().load(str(path))
