@@ -11,6 +11,7 @@ with the process's peak RSS. Error: mean vertex error over the ICT face region's
 relative to the mean true displacement, per shape, then averaged (as benchmarks/retarget.py).
 
 Usage: python benchmarks/scan_transfer.py [--full-at 1]   (subdivision levels solved in full too)
+       python benchmarks/scan_transfer.py --cli   (the whole command on files, plain and textured)
 """
 
 from __future__ import annotations
@@ -137,6 +138,106 @@ def motion_rows(shared: Path) -> list[dict]:
     return rows
 
 
+def write_cli_inputs(folder: Path, shared: Path, levels: int, textured: bool) -> tuple[Path, Path, Path]:
+    """The user's files for ``facemorph transfer``: the model (the ICT shapes in the captured face's
+    468-vertex topology, benchmarks/ict.py), the pairs CSV (canonical vertex, ICT vertex) and the
+    subdivided head as an OBJ, ``textured``: with cylindrical UVs (a seam at the back), an MTL and a
+    1024 x 1024 image. In ``folder`` (a temporary one: the head is ICT's, never committed)."""
+    import cv2
+    import igl
+    from ict import canonical_correspondences
+
+    from facemorph.blendshapes import BlendshapeModel
+    from facemorph.canonical import load_canonical_face
+
+    d = ict_cached(shared)
+    canon = canonical_correspondences(load_ict(shared))
+    names = [str(n) for n in d["names"]]
+    model = BlendshapeModel(d["neutral"][canon], load_canonical_face().faces, np.ones((1, 468)), ["face"],
+                            d["deltas"][:, canon], names, np.zeros(len(names), np.int64)).save(folder / "model.npz")
+    pairs = folder / "pairs.csv"
+    np.savetxt(pairs, np.c_[np.arange(468), canon], fmt="%d", delimiter=",", header="source_index,target_index",
+               comments="")
+    v, f = d["neutral"], d["faces"]
+    for _ in range(levels):
+        v, f = igl.upsample(v, f)[:2]
+    obj = folder / "head.obj"
+    with open(obj, "w") as fh:
+        if textured:
+            centre = v.mean(axis=0)
+            u = np.arctan2(v[:, 0] - centre[0], v[:, 2] - centre[2]) / (2 * np.pi) + 0.5  # 0.5 at the front
+            h = (v[:, 1] - v[:, 1].min()) / np.ptp(v[:, 1])
+            cu = u[f]
+            wrap = np.ptp(cu, axis=1) > 0.5  # a face across the back: its own copy of the seam
+            cu[wrap] = np.where(cu[wrap] < 0.5, cu[wrap] + 1.0, cu[wrap]) * 0.999
+            uvs, corner = np.unique(np.stack([cu, h[f]], axis=-1).reshape(-1, 2), axis=0, return_inverse=True)
+            image = np.random.default_rng(0).integers(0, 256, (1024, 1024, 3), dtype=np.uint8)
+            cv2.imwrite(str(folder / "skin.png"), image)
+            (folder / "head.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+            fh.write("mtllib head.mtl\n")
+        np.savetxt(fh, v, fmt="v %.6f %.6f %.6f")
+        if textured:
+            np.savetxt(fh, np.c_[uvs[:, 0], 1 - uvs[:, 1]], fmt="vt %.6f %.6f")
+            fh.write("usemtl skin\n")
+            c = corner.reshape(-1, 3) + 1
+            np.savetxt(fh, np.c_[f[:, 0] + 1, c[:, 0], f[:, 1] + 1, c[:, 1], f[:, 2] + 1, c[:, 2]],
+                       fmt="f %d/%d %d/%d %d/%d")
+        else:
+            np.savetxt(fh, f + 1, fmt="f %d %d %d")
+    return model, pairs, obj
+
+
+def glb_vertex_count(path: Path) -> int:
+    """The vertex count of a GLB's first primitive, from its JSON chunk alone (the binary is gigabytes)."""
+    import struct
+
+    with open(path, "rb") as fh:
+        fh.seek(12)
+        length, _kind = struct.unpack("<I4s", fh.read(8))
+        doc = json.loads(fh.read(length))
+    return int(doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["count"])
+
+
+#: Runs a command as its only child and prints its peak RSS (kB) and exit status: the CLI's own peak.
+PEAK_OF_CHILD = ("import json, resource, subprocess, sys; rc = subprocess.run(sys.argv[1:]).returncode; "
+                 "print(json.dumps({'rc': rc, 'peak_kb': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss}))")
+
+
+def cli_rows(shared: Path, levels: int = 3) -> list[dict]:
+    """``facemorph transfer MODEL --target head.obj --correspondences pairs.csv -o out.npz --glb out.glb``
+    as a user runs it, plain and textured: wall time, peak RSS, the GLB's vertices and the error of
+    the written model (as :func:`child`, the captured face's topology as source)."""
+    import tempfile
+
+    from facemorph.retarget.rigs import load_rig
+
+    d = ict_cached(shared)
+    names = [str(n) for n in d["names"]]
+    rows = []
+    for textured in (False, True):
+        with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+            folder = Path(tmp)
+            model, pairs, obj = write_cli_inputs(folder, shared, levels, textured)
+            cmd = [sys.executable, "-m", "facemorph.cli", "transfer", str(model), "--target", str(obj),
+                   "--correspondences", str(pairs), "--units", "cm", "-o", str(folder / "out.npz"), "--glb",
+                   str(folder / "out.glb")]
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-c", PEAK_OF_CHILD, *cmd], capture_output=True, text=True)
+            seconds = time.perf_counter() - t0
+            status = json.loads(proc.stdout.strip().splitlines()[-1])
+            if status["rc"] != 0:
+                raise SystemExit(f"facemorph transfer failed: {proc.stderr.strip()[-800:]}")
+            pred = load_rig(folder / "out.npz").effective_deltas()[:, : len(d["neutral"])]
+            _, r = errors(pred, d["deltas"])
+            glb_vertices = glb_vertex_count(folder / "out.glb")
+            rows.append({"target": f"{'textured ' if textured else ''}OBJ, {obj.stat().st_size / 2**20:.0f} MB",
+                         "wall s": round(seconds, 1), "peak RSS GiB": round(status["peak_kb"] / 2**20, 2),
+                         "GLB vertices": glb_vertices, "mean relative error": f"{100 * r.mean():.1f}%",
+                         "blinks": f"{100 * np.mean([r[names.index(b)] for b in BLINKS]):.1f}%"})
+            print(rows[-1], flush=True)
+    return rows
+
+
 def run_child(levels: int, mode: str, proxy_size: int) -> dict:
     proc = subprocess.run([sys.executable, __file__, "--child", str(levels), mode, str(proxy_size)],
                           capture_output=True, text=True)
@@ -149,12 +250,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--full-at", type=int, nargs="*", default=[1], help="subdivision levels also solved in full")
+    ap.add_argument("--cli", action="store_true", help="instead: the whole `facemorph transfer` command on files "
+                    "of the 1.7 M-vertex head, plain and textured (~5 GB of temporary files)")
     args = ap.parse_args(argv)
     if args.child:
         print(json.dumps(child(int(args.child[0]), args.child[1], int(args.child[2]))))
         return 0
     shared = shared_or_skip()
     if shared is None:
+        return 0
+    if args.cli:
+        CACHE.mkdir(parents=True, exist_ok=True)
+        rows = cli_rows(shared)
+        print(table(rows, list(rows[0])))
+        write_results("scan_transfer_cli", {"rows": rows})
         return 0
     from facemorph.retarget.scan import PROXY_SIZE
 
