@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gzip
 import logging
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -50,7 +49,7 @@ def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
                     verts.append(line[2:])
                 elif line.startswith("f "):
                     polygons.append(line[2:])
-        f = _triangles(polygons)
+        f = obj_triangles(polygons)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ValueError(f"{path}: not a readable OBJ ({exc})") from None
     if not verts:
@@ -66,24 +65,45 @@ def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     return v, f
 
 
-def _triangles(polygons: list[str]) -> NDArray[np.int64]:
-    """(m, 3) the OBJ vertex indices (as written: 1-based or negative) of face lines' bodies, each
-    polygon fanned from its first corner, in file order; texture and normal indices dropped."""
+def _corner_fields(polygons: list[str]) -> NDArray[np.int64] | None:
+    """(p, c, k) the k slash-separated indices of every corner of face lines' bodies (``v``,
+    ``v/vt``, ``v/vt/vn`` or ``v//vn``, a missing index as 0), parsed in C (17x faster than line by
+    line at 3 M faces), when every line has one polygon size and one corner format; else None."""
+    text = "".join(polygons)
+    if "//" in text:
+        text = text.replace("//", "/0/")
+    first = text[: text.find("\n")] if "\n" in text else text
+    tokens = first.split()
+    if not tokens:
+        return None
+    k = tokens[0].count("/") + 1
+    try:
+        rows = np.loadtxt((text.replace("/", " ") if k > 1 else text).splitlines(), dtype=np.int64, ndmin=2)
+    except ValueError:  # polygon sizes or corner formats differ
+        return None
+    corners = rows.shape[1] // k
+    # one format throughout: as many slashes as the (p, c, k) reading has separators
+    if rows.shape[1] % k or corners < 3 or corners != len(tokens) or text.count("/") != len(rows) * corners * (k - 1):
+        return None
+    return rows.reshape(len(rows), corners, k)
+
+
+def obj_triangles(polygons: list[str], field: int = 0) -> NDArray[np.int64]:
+    """(m, 3) one index of each triangle corner from OBJ face lines' bodies (``field`` 0: the vertex,
+    1: the texture coordinate, 2: the normal; as written: 1-based or negative, 0 where the line has
+    none), each polygon fanned from its first corner, in file order."""
     if not polygons:
         return np.zeros((0, 3), np.int64)
-    if any("/" in p for p in polygons):
-        polygons = re.sub(r"/\S*", "", "".join(polygons)).splitlines()
-    try:  # one polygon size throughout (a triangle or quad mesh): parsed in C, 17x faster at 3 M faces
-        rows = np.loadtxt(polygons, dtype=np.int64, ndmin=2)
-    except ValueError:
-        rows = None
-    if rows is not None and rows.shape[1] >= 3:
+    fields = _corner_fields(polygons)
+    if fields is not None:
+        rows = fields[:, :, field] if field < fields.shape[2] else np.zeros(fields.shape[:2], np.int64)
         c = rows.shape[1]
         return np.stack([np.stack([rows[:, 0], rows[:, i], rows[:, i + 1]], axis=1) for i in range(1, c - 1)],
                         axis=1).reshape(-1, 3)
     faces: list[list[int]] = []
-    for line in polygons:  # mixed sizes
-        idx = [int(tok) for tok in line.split()]
+    for line in polygons:  # mixed sizes or formats
+        parts = [tok.split("/") for tok in line.split()]
+        idx = [int(t[field]) if len(t) > field and t[field] else 0 for t in parts]
         faces.extend([idx[0], idx[i], idx[i + 1]] for i in range(1, len(idx) - 1))
     return np.asarray(faces, np.int64).reshape(-1, 3)
 

@@ -43,26 +43,31 @@ def _read_image(path: Path) -> NDArray[np.uint8] | None:
 
 
 def _obj_texture(path: Path, n_faces: int) -> SurfaceTexture | None:
-    uv: list[list[float]] = []
-    corners: list[list[int]] = []
+    from .meshio import obj_triangles
+
+    uv_lines: list[str] = []
+    polygons: list[str] = []
     mtllib = None
     with open(path, encoding="utf-8", errors="replace") as fh:
         for line in fh:
             if line.startswith("vt "):
-                uv.append([float(x) for x in line.split()[1:3]])
+                uv_lines.append(line[3:])
             elif line.startswith("f "):
-                toks = [t.split("/") for t in line[2:].split()]
-                vt = [int(t[1]) if len(t) > 1 and t[1] else 0 for t in toks]
-                corners.extend([vt[0], vt[i], vt[i + 1]] for i in range(1, len(vt) - 1))  # as read_obj's fan
+                polygons.append(line[2:])
             elif line.startswith("mtllib ") and mtllib is None:
                 mtllib = line.split(maxsplit=1)[1].strip()
-    if not uv or not corners or len(corners) != n_faces:
+    if not uv_lines or not polygons:
         return None
-    c = np.asarray(corners, np.int64)
+    c = obj_triangles(polygons, field=1)  # each corner's vt, fanned as read_obj fans the faces
+    if len(c) != n_faces:
+        return None
     if (c == 0).any():
         log.warning("%s: some faces have no texture coordinates; the texture is not carried", path)
         return None
-    uv_arr = np.asarray(uv, np.float64)
+    try:
+        uv_arr = np.loadtxt(uv_lines, dtype=np.float64, usecols=(0, 1), ndmin=2)
+    except ValueError as exc:
+        raise ValueError(f"{path}: bad texture coordinate line ({exc})") from None
     c = np.where(c < 0, c + len(uv_arr), c - 1)
     if c.min() < 0 or c.max() >= len(uv_arr):
         raise ValueError(f"{path}: texture coordinate indices out of range for {len(uv_arr)} vt lines")
@@ -143,9 +148,28 @@ def read_texture(path: str | Path, vertices: NDArray[np.float64], faces: NDArray
 def split_at_seams(faces: NDArray[np.int64], corner_uv: NDArray[np.float64],
                    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
     """One vertex per (vertex, UV) pair: ``source`` (n', ) the original vertex of each new one,
-    the new faces (m, 3) and the new per-vertex UVs (n', 2). A mesh without seams keeps its vertices
-    (``source`` is then ``arange(n)`` over the referenced ones, in order)."""
-    keys = np.concatenate([faces.reshape(-1, 1).astype(np.float64), corner_uv.reshape(-1, 2)], axis=1)
-    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
-    source = uniq[:, 0].astype(np.int64)
-    return source, inverse.reshape(-1, 3).astype(np.int64), uniq[:, 1:]
+    the new faces (m, 3) and the new per-vertex UVs (n', 2), ordered by vertex then UV (as
+    ``np.unique`` of the (vertex, u, v) rows orders them). A mesh without seams keeps its vertices
+    (``source`` is then ``arange(n)`` over the referenced ones, in order).
+
+    Linear in the corners: each vertex takes the UV of one of its corners, and only the corners with
+    another UV (the seams') are sorted; ``np.unique`` over all 10 M corners of a 1.7 M-vertex scan
+    took 11 s."""
+    cv = np.asarray(faces, np.int64).reshape(-1)
+    cu = np.asarray(corner_uv, np.float64).reshape(-1, 2)
+    n = int(cv.max()) + 1 if len(cv) else 0
+    ref = np.zeros((n, 2))
+    ref[cv] = cu  # one of each vertex's corner UVs
+    other = np.flatnonzero((cu != ref[cv]).any(axis=1))
+    used = np.flatnonzero(np.bincount(cv, minlength=n))
+    extra, extra_of = np.unique(np.c_[cv[other], cu[other]], axis=0, return_inverse=True)
+    pairs = np.concatenate([np.c_[used, ref[used]], extra])  # distinct: the extras differ from ref
+    order = np.lexsort((pairs[:, 2], pairs[:, 1], pairs[:, 0]))  # by vertex, then u, then v
+    rank = np.empty(len(pairs), np.int64)
+    rank[order] = np.arange(len(pairs))
+    new_id = np.full(n, -1, np.int64)
+    new_id[used] = rank[: len(used)]
+    inverse = new_id[cv]
+    inverse[other] = rank[len(used) + extra_of.reshape(-1)]
+    pairs = pairs[order]
+    return pairs[:, 0].astype(np.int64), inverse.reshape(-1, 3), pairs[:, 1:]

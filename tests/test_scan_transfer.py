@@ -288,6 +288,54 @@ def textured_rig(tmp_path, kind: str):
     return out
 
 
+@pytest.mark.parametrize("seams", [0, 1, 40])
+def test_the_seam_split_is_what_numpy_unique_of_the_vertex_uv_rows_gives(seams):
+    from facemorph.texture import split_at_seams
+
+    rng = np.random.default_rng(seams)
+    faces = rng.integers(0, 300, size=(500, 3))
+    faces[faces == 7] = 8  # vertex 7 unreferenced
+    uv = rng.uniform(0, 1, (300, 2))
+    corner = uv[faces]
+    for vertex in rng.choice(np.unique(faces), size=seams, replace=False):  # a second or third UV at some
+        at = np.argwhere(faces == vertex)
+        pick = at[rng.random(len(at)) < 0.5]
+        corner[pick[:, 0], pick[:, 1]] = rng.choice([[0.0, 0.0], [-0.0, 1.0], [0.25, 0.5]])
+    # the oracle: np.unique over every corner's (vertex, u, v) row
+    keys = np.concatenate([faces.reshape(-1, 1).astype(np.float64), corner.reshape(-1, 2)], axis=1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    source, new_faces, new_uv = split_at_seams(faces, corner)
+    assert np.array_equal(source, uniq[:, 0].astype(np.int64))
+    assert np.array_equal(new_faces, inverse.reshape(-1, 3))
+    assert np.array_equal(new_uv, uniq[:, 1:])
+    assert np.array_equal(new_uv[new_faces], corner)  # every corner keeps its UV
+    if not seams:
+        assert np.array_equal(source, np.unique(faces))
+
+
+@pytest.mark.parametrize("style", ["v/vt", "v/vt/vn", "v//vn", "mixed sizes", "negative"])
+def test_obj_texture_indices_read_as_the_line_by_line_reading_gives(style):
+    from facemorph.meshio import obj_triangles
+
+    rng = np.random.default_rng(2)
+    sizes = [3, 4, 5] if style == "mixed sizes" else [4]
+    polygons = [(rng.choice(50, size=rng.choice(sizes), replace=False) + 1,
+                 rng.choice(90, size=5, replace=False) + 1) for _ in range(100)]
+    lines = []
+    for v, t in polygons:
+        t = t[: len(v)] - (91 if style == "negative" else 0)
+        corner = {"v//vn": "{a}//{a}", "v/vt/vn": "{a}/{b}/{a}"}.get(style, "{a}/{b}")
+        lines.append(" ".join(corner.format(a=a, b=b) for a, b in zip(v, t, strict=True)) + "\n")
+    # the oracle: each polygon fanned from its first corner, the vt (0 where there is none)
+    expected = []
+    for v, t in polygons:
+        t = np.zeros(len(v), np.int64) if style == "v//vn" else t[: len(v)] - (91 if style == "negative" else 0)
+        expected += [[t[0], t[i], t[i + 1]] for i in range(1, len(v) - 1)]
+    assert np.array_equal(obj_triangles(lines, field=1), np.asarray(expected))
+    vertices = [[v[0], v[i], v[i + 1]] for v, _ in polygons for i in range(1, len(v) - 1)]
+    assert np.array_equal(obj_triangles(lines), np.asarray(vertices))
+
+
 def test_first_of_equal_rows_is_what_numpy_unique_gives():
     from facemorph.meshio import first_of_equal_rows
 
