@@ -69,11 +69,8 @@ def _corner_fields(polygons: list[str]) -> NDArray[np.int64] | None:
     """(p, c, k) the k slash-separated indices of every corner of face lines' bodies (``v``,
     ``v/vt``, ``v/vt/vn`` or ``v//vn``, a missing index as 0), parsed in C (17x faster than line by
     line at 3 M faces), when every line has one polygon size and one corner format; else None."""
-    text = "".join(polygons)
-    if "//" in text:
-        text = text.replace("//", "/0/")
-    first = text[: text.find("\n")] if "\n" in text else text
-    tokens = first.split()
+    text = "".join(polygons).replace("//", "/0/")
+    tokens = polygons[0].replace("//", "/0/").split()
     if not tokens:
         return None
     k = tokens[0].count("/") + 1

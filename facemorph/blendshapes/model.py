@@ -96,6 +96,11 @@ class BlendshapeModel:
         """(k, n, 3): each delta times its group's per-vertex weight, W[g_j][:, None] * D_j."""
         return self.group_weights[self.shape_group][:, :, None] * self.deltas
 
+    def effective_delta(self, j: int) -> NDArray[np.float64]:
+        """(n, 3): shape ``j``'s row of :meth:`effective_deltas`, without the (k, n, 3) array (gigabytes
+        for a scan-size rig)."""
+        return self.group_weights[self.shape_group[j]][:, None] * self.deltas[j]
+
     def evaluate(self, weights: ArrayLike) -> NDArray[np.float64]:
         """S(a) for weights (k,) -> (n, 3), or (T, k) -> (T, n, 3)."""
         a = as_array("weights", weights, np.float64)

@@ -103,7 +103,7 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     import pygltflib as g
 
     material = material or skin_material()
-    source, out_faces = np.arange(model.n_vertices), model.faces
+    source, out_faces = None, model.faces
     if seam_split is not None:
         source = np.asarray(seam_split[0])
         if source.ndim != 1 or not np.issubdtype(source.dtype, np.integer) or (
@@ -111,12 +111,13 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
             raise ValueError(f"seam_split: expected source (n',) integer indices into the model's "
                              f"{model.n_vertices} vertices, got {source.dtype} {source.shape}")
         out_faces = check_faces("seam_split faces", seam_split[1], len(source))
-    if material.texcoords is not None and len(material.texcoords) != len(source):
-        raise ValueError(f"material.texcoords: expected ({len(source)}, 2) for the GLB's vertices, "
+    n_out = model.n_vertices if source is None else len(source)
+    if material.texcoords is not None and len(material.texcoords) != n_out:
+        raise ValueError(f"material.texcoords: expected ({n_out}, 2) for the GLB's vertices, "
                          f"got {np.shape(material.texcoords)}")
 
     def take(a: NDArray) -> NDArray:
-        return a if seam_split is None else a[source]
+        return a if source is None else a[source]
 
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
@@ -144,7 +145,7 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     idx = accessor(out_faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
     targets = []
     for j in range(model.n_shapes):  # one effective shape at a time: a scan's k x n x 3 is gigabytes
-        d = model.group_weights[model.shape_group[j]][:, None] * model.deltas[j]
+        d = model.effective_delta(j)
         # each shape's normals too (as NORMAL deltas): a viewer then shades the expression, not the neutral
         dn = take(normals(model.neutral + d) - base_normals).astype(np.float32)
         targets.append({"POSITION": accessor((take(d) * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY,
