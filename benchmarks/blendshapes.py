@@ -43,6 +43,7 @@ from benchmarks.common import shared_clips, shared_data, table, write_results
 from benchmarks.ict import canonical_correspondences, load_ict
 from benchmarks.landmarks import CACHE
 from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
+from facemorph.blendshapes.regularise import LIP_FIT_WEIGHT
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import lip_gap_error_mm, pca_reconstruction, rms_mm
 from facemorph.synthetic import sparse_trajectories
@@ -54,6 +55,7 @@ IDENTITY_SCALE_CM = 4.0
 SPARSE_SHAPES = 35
 METHODS = {
     "default": GenerationSettings(),
+    "default, fitted without the closed-lip term": GenerationSettings(lip_fit=0.0),
     "paper, tolerance 10 cm^2": GenerationSettings(policy="paper", tolerance_sse=10.0),
     "paper, tolerance 50 cm^2": GenerationSettings(policy="paper", tolerance_sse=50.0),
 }
@@ -125,7 +127,7 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
     t0 = time.perf_counter()
     model, _ = autogen(train, faces, settings=settings)
     online = (time.perf_counter() - t0) / split
-    held = fit_sequence(model, test)
+    held = fit_sequence(model, test, lip_fit=(settings or GenerationSettings()).lip_fit)
     recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
     e = rms_mm(recon, test_clean)
     k = model.n_shapes
@@ -168,11 +170,15 @@ def fit_speed(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray, frames
             for f in frames:
                 solver.solve(f)
             best = min(best, (time.perf_counter() - t0) / len(frames))
-        many = np.inf
+        many = lips = np.inf
+        lip_solver = BoundedSolver(model, l2=0.0, lip_weight=LIP_FIT_WEIGHT)
         for _ in range(3):  # offline: every frame at once, vectorised (the final refit's path)
             t0 = time.perf_counter()
             solver.solve_many(frames)
             many = min(many, (time.perf_counter() - t0) / len(frames))
+            t0 = time.perf_counter()
+            lip_solver.solve_many(frames)  # the final refit's problem: closed-lip frames with the gap term
+            lips = min(lips, (time.perf_counter() - t0) / len(frames))
         a = model.effective_deltas().reshape(k, -1).T
         t0 = time.perf_counter()
         diff = 0.0
@@ -180,7 +186,8 @@ def fit_speed(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray, frames
             ref = lsq_linear(a, (f - neutral).reshape(-1), bounds=(0, 1), method="bvls", tol=1e-12).x
             diff = max(diff, float(np.abs(solver.solve(f) - ref).max()))
         lsq = (time.perf_counter() - t0) / 40
-    return {"us": 1e6 * best, "batch_us": 1e6 * many, "lsq_us": 1e6 * lsq, "max_weight_diff": diff}
+    return {"us": 1e6 * best, "batch_us": 1e6 * many, "lip_batch_us": 1e6 * lips, "lsq_us": 1e6 * lsq,
+            "max_weight_diff": diff}
 
 
 def main(argv=None) -> int:
@@ -216,7 +223,7 @@ def main(argv=None) -> int:
     neutral, deltas, _ = ict_at_landmarks(data)
     speed = fit_speed(neutral, deltas, faces, sets["ict"]["noisy"][1000:1300])
     print(f"\nfit at k=50, n=468, one core: {speed['us']:.1f} us/frame (best of 3; all frames at once "
-          f"{speed['batch_us']:.1f}); scipy lsq_linear (BVLS) "
+          f"{speed['batch_us']:.1f}, with the closed-lip term {speed['lip_batch_us']:.1f}); scipy lsq_linear (BVLS) "
           f"{speed['lsq_us']:.0f} us/frame ({speed['lsq_us'] / speed['us']:.0f}x slower); largest weight "
           f"difference {speed['max_weight_diff']:.1e}")
     path = write_results("blendshapes", {"rows": out, "fit": speed, "seed": args.seed,

@@ -560,8 +560,7 @@ class Capture:
         refit = bool(self.settings.refit and self._store is not None and self._store.count)
         self.generator.finish(prune=refit)  # pruning renumbers the shapes: only when every frame is refitted
         if refit:
-            solver = self.generator.solver
-            solver.reset()
+            solver = self.generator.output_solver()  # with the closed-lip term
             rows = np.asarray(self._metric_rows)
             done = 0
             for block in self._store.blocks():

@@ -10,7 +10,7 @@ from facemorph.blendshapes import AutoGenerator, BlendshapeModel, BoundedSolver,
 from facemorph.blendshapes.generation import fit_sequence, initial_model
 from facemorph.blendshapes.groups import harmonic_groups, load_groups_toml, preset_groups
 from facemorph.blendshapes.neutral import estimate_neutral
-from facemorph.blendshapes.regularise import LaplacianSmoother, apply_lip_contact, inner_lip_pairs
+from facemorph.blendshapes.regularise import LIP_CONTACT_CM, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
 from facemorph.blendshapes.solver import solve_box_qp
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import rms_mm
@@ -91,6 +91,100 @@ def test_incremental_gram_equals_fresh(field_model):
     assert np.allclose(solver.hessian(), fresh.hessian())
     frame = field_model.evaluate(np.linspace(0, 1, field_model.n_shapes))
     assert np.allclose(solver.fit(frame).weights, fresh.fit(frame).weights)
+
+
+def _lips_closed(frame: np.ndarray, neutral: np.ndarray) -> bool:
+    """Every facing inner-lip pair at most its neutral gap plus the contact distance (written out)."""
+    p = inner_lip_pairs()
+    gap = np.linalg.norm(frame[p[:, 0]] - frame[p[:, 1]], axis=1)
+    return bool((gap <= np.linalg.norm(neutral[p[:, 0]] - neutral[p[:, 1]], axis=1) + LIP_CONTACT_CM).all())
+
+
+@pytest.fixture(scope="module")
+def lip_frames(field_model):
+    """Noisy frames of the field model, half with the lips closed (no jaw), half open."""
+    rng = np.random.default_rng(7)
+    k = field_model.n_shapes
+    jaw = field_model.names.index("jaw_open")
+    frames = []
+    for i in range(16):
+        w = rng.uniform(0, 0.6, k)
+        w[jaw] = 0.0 if i % 2 else 0.9
+        frames.append(field_model.evaluate(w) + rng.normal(0, 0.02, (468, 3)))
+    frames = np.stack(frames)
+    closed = np.array([_lips_closed(f, field_model.neutral) for f in frames])
+    assert closed.any() and not closed.all()
+    return frames, closed
+
+
+def test_closed_lip_term_matches_lsq_linear(field_model, lip_frames):
+    """Per frame, the fit with the lip term is the bounded least squares of the vertices stacked
+    with the closed lips' gap rows (scipy's BVLS, the rows written out); the open frames get none."""
+    frames, closed = lip_frames
+    lw = 3.0
+    solver = BoundedSolver(field_model, l2=0.01, lip_weight=lw)
+    k, n0 = field_model.n_shapes, field_model.neutral
+    p = inner_lip_pairs()
+    eff = field_model.effective_deltas()
+    a = eff.reshape(k, -1).T
+    d = (eff[:, p[:, 0]] - eff[:, p[:, 1]]).reshape(k, -1).T
+    ridge = np.sqrt(np.diag(solver.hessian()) - np.einsum("ij,ij->j", a, a))  # l2 and the Gram's own ridge
+    refs = []
+    for frame, shut in zip(frames, closed, strict=True):
+        rows, rhs = [a, np.diag(ridge)], [(frame - n0).reshape(-1), np.zeros(k)]
+        if shut:
+            gap = (frame[p[:, 0]] - frame[p[:, 1]]) - (n0[p[:, 0]] - n0[p[:, 1]])
+            rows.append(np.sqrt(lw) * d)
+            rhs.append(np.sqrt(lw) * gap.reshape(-1))
+        refs.append(lsq_linear(np.vstack(rows), np.concatenate(rhs), bounds=(0, 1), method="bvls", tol=1e-12).x)
+        assert np.abs(solver.solve(frame) - refs[-1]).max() < 1e-9
+    refs = np.stack(refs)
+    for chain in (True, False):  # the sequence at once: the same answers
+        assert np.abs(BoundedSolver(field_model, l2=0.01, lip_weight=lw).solve_many(frames, chain=chain)
+                      - refs).max() < 1e-9
+    # grown by a shape, it is the solver made fresh
+    grown = BoundedSolver(field_model.without_shapes([k - 1]), l2=0.01, lip_weight=lw)
+    grown.add_shape(field_model)
+    assert np.abs(grown.solve_many(frames, chain=False) - refs).max() < 1e-9
+    # with the temporal term the frames are solved one by one: the same as solving them in turn
+    seq = BoundedSolver(field_model, l2=0.01, lt=0.5, lip_weight=lw)
+    turn = BoundedSolver(field_model, l2=0.01, lt=0.5, lip_weight=lw)
+    assert np.abs(seq.solve_many(frames) - np.stack([turn.solve(f) for f in frames])).max() < 1e-12
+
+
+def test_closed_lip_term_trades_the_face_for_the_gap(face, field_model, lip_frames):
+    """A shape that raises the brows and parts the lips by 0.6 mm, fitted to raised brows with closed
+    lips: the term takes weight off it, so the gap gets closer to the frame's and the
+    face's own objective gets worse; no more than that. Open frames are fitted as without the term."""
+    fields = expression_fields()
+    p = inner_lip_pairs()
+    parting = np.zeros((468, 3))
+    parting[p[:, 1], 1] = -0.06
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"],
+                            deltas=np.stack([fields["brow_raise"] + parting, fields["smile_left"]]),
+                            names=["brow_parting", "smile"], shape_group=np.zeros(2, np.int64))
+    frame = face.vertices + fields["brow_raise"] + 0.5 * fields["smile_left"]
+    assert _lips_closed(frame, face.vertices)
+    plain, lips = BoundedSolver(model, l2=0.01), BoundedSolver(model, l2=0.01, lip_weight=300.0)
+    wp, wl = plain.solve(frame), lips.solve(frame)
+    a = model.effective_deltas().reshape(2, -1).T
+    ridge = np.diag(plain.hessian()) - np.einsum("ij,ij->j", a, a)
+
+    def face_objective(w):
+        return float(np.sum((a @ w - (frame - face.vertices).reshape(-1)) ** 2) + ridge @ w**2)
+
+    def gap_error(w):
+        s = model.evaluate(w)
+        return float(np.linalg.norm((s[p[:, 0]] - s[p[:, 1]]) - (frame[p[:, 0]] - frame[p[:, 1]])))
+
+    assert wl[0] < wp[0]
+    assert gap_error(wl) < 0.8 * gap_error(wp)
+    assert face_objective(wl) >= face_objective(wp) - 1e-12
+    frames, closed = lip_frames
+    for f in frames[~closed]:
+        assert np.abs(BoundedSolver(field_model, l2=0.01).solve(f) - BoundedSolver(
+            field_model, l2=0.01, lip_weight=3.0).solve(f)).max() < 1e-12
 
 
 def test_report_units(face):
@@ -270,6 +364,11 @@ def test_model_validation(face):
         model.evaluate(np.zeros(3))
     with pytest.raises(ValueError, match="vertex_weights"):
         BoundedSolver(model, vertex_weights=np.zeros(468))
+    for bad in (-1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="lip_weight: expected finite >= 0"):
+            BoundedSolver(model, lip_weight=bad)
+        with pytest.raises(ValueError, match="lip_fit: expected finite >= 0"):
+            GenerationSettings(lip_fit=bad)
     with pytest.raises(ValueError, match="policy"):
         GenerationSettings(policy="greedy")
     with pytest.raises(ValueError, match="threshold_mm"):

@@ -30,7 +30,7 @@ from ..validation import check_faces, check_vertices
 from .groups import resolve_groups
 from .model import BlendshapeModel
 from .neutral import estimate_neutral
-from .regularise import DEFAULT_LAMBDA_CM2, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
+from .regularise import DEFAULT_LAMBDA_CM2, LIP_FIT_WEIGHT, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
 from .solver import BoundedSolver, FitResult
 
 log = logging.getLogger(__name__)
@@ -95,6 +95,9 @@ class GenerationSettings:
     source: str = "residual"
     smoothing: float = DEFAULT_LAMBDA_CM2
     lip_contact: bool = True
+    #: weight of the closed-lip gap in the finished model's fit (:meth:`AutoGenerator.output_solver`;
+    #: :class:`.solver.BoundedSolver`'s ``lip_weight``; 0: off)
+    lip_fit: float = LIP_FIT_WEIGHT
     novelty: float = 0.3
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
@@ -123,6 +126,8 @@ class GenerationSettings:
             raise ValueError(f"max_shapes: expected >= 1, got {self.max_shapes}")
         if not self.smoothing >= 0:
             raise ValueError(f"smoothing: expected >= 0 cm^2 (0: off), got {self.smoothing}")
+        if not (np.isfinite(self.lip_fit) and self.lip_fit >= 0):
+            raise ValueError(f"lip_fit: expected finite >= 0 (0: off), got {self.lip_fit}")
         if not 0 <= self.novelty < 1:
             raise ValueError(f"novelty: expected in [0, 1), got {self.novelty}")
         if self.refine_every < 0 or self.buffer_frames < 1:
@@ -213,7 +218,7 @@ class AutoGenerator:
 
     # --- shapes -----------------------------------------------------------------------------------
 
-    def _make_solver(self, model: BlendshapeModel, vertex_weights) -> BoundedSolver:
+    def _make_solver(self, model: BlendshapeModel, vertex_weights, lip_weight: float = 0.0) -> BoundedSolver:
         """A solver for ``model`` with the named shapes' pulls toward their targets."""
         eff = model.effective_deltas().reshape(model.n_shapes, 3 * model.n_vertices)
         diag = np.einsum("ij,ij->i", eff, eff)
@@ -223,7 +228,16 @@ class AutoGenerator:
                 ridge[j] = DRIVEN_REL * diag[j]
             elif name in self.prior:
                 ridge[j] = self.settings.score_prior * diag[j]
-        return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge)
+        return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge,
+                             lip_weight=lip_weight)
+
+    def output_solver(self) -> BoundedSolver:
+        """The fit a finished model gives the frames (the take's final refit, :func:`fit_sequence`):
+        the generation's, plus the closed-lip gap term (``settings.lip_fit``). Growth and refinement
+        fit without it: on closed lips it trades some of the face's error for the gap, and shapes
+        grown from that trade came out worse (benchmarks/blendshapes.py: W040 5 -> 7 shapes, 1.20x
+        -> 1.24x the PCA bound)."""
+        return self._make_solver(self.model, self.solver.mass, self.settings.lip_fit)
 
     def named(self) -> NDArray[np.bool_]:
         """(k,) which shapes are named (template) shapes."""
@@ -662,11 +676,14 @@ def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDAr
     return gen.model, fit
 
 
-def fit_sequence(model: BlendshapeModel, frames: NDArray[np.float64], l2: float = 1e-4, lt: float = 0.0) -> SequenceFit:
-    """Fit (T, n, 3) frames with the model frozen."""
+def fit_sequence(model: BlendshapeModel, frames: NDArray[np.float64], l2: float = 1e-4, lt: float = 0.0,
+                 lip_fit: float = LIP_FIT_WEIGHT) -> SequenceFit:
+    """Fit (T, n, 3) frames with the model frozen (``lip_fit``: the closed-lip gap term's weight,
+    :class:`GenerationSettings`)."""
     frames = np.asarray(frames, np.float64)
     if frames.ndim != 3 or frames.shape[1:] != (model.n_vertices, 3):
         raise ValueError(f"frames: expected (T, {model.n_vertices}, 3) to match the model, got {frames.shape}")
-    gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0))
+    gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0, lip_fit=lip_fit))
     gen.generate = False
+    gen.solver = gen.output_solver()
     return _collect(gen, frames, grow=False)

@@ -30,6 +30,10 @@ DEFAULT_LAMBDA_CM2 = 0.1
 #: An inner-lip pair counts as closed when its gap is at most the neutral's gap plus this (cm): the
 #: network's neutral lips are 1.5-2.3 mm apart, and a parted mouth opens by several mm.
 LIP_CONTACT_CM = 0.1
+#: On frames with closed lips, the fit weighs each inner-lip pair's gap vector this much against one
+#: vertex's position (:class:`.solver.BoundedSolver`): benchmarks/blendshapes.py, held-out lip-gap
+#: error with 1 against 0 (d9 0.55 -> 0.47 mm) at the same RMS; from 3 the synthetic sets' RMS rises.
+LIP_FIT_WEIGHT = 1.0
 #: Up to this many vertices the smoothing is one precomputed dense operator (M + lam K)^-1 M, in
 #: float32 (the 468 face: 0.9 MB, ~32 us a delta); above it, a sparse LU solve.
 DENSE_MAX_VERTICES = 2000

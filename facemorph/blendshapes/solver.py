@@ -5,10 +5,15 @@ Per frame, with ``A`` the (3n, k) matrix of effective deltas and ``M`` per-verte
     a = argmin ||F - S(a)||^2_M + l2 ||a||^2 + lt ||a - a_prev||^2 + sum_j r_j (a_j - p_j)^2,   0 <= a <= 1
 
 where ``r`` (k,) is an optional per-shape pull toward a per-frame target ``p`` (a prior on the
-weights, e.g. another estimator's reading; 0 by default).
+weights, e.g. another estimator's reading; 0 by default). On a frame whose lips are closed (every
+facing inner-lip pair of the 468 face at most its neutral gap plus ``LIP_CONTACT_CM``), the optional
+lip term ``lw * sum_pairs ||(S_u - S_l) - (F_u - F_l)||^2`` also asks the fit for the frame's own
+lip gap: what a viewer sees of closed lips is their gap, and a model that explains the face well on
+average may still leave them a fraction of a millimetre open (the paper's gaping lips, in the fit).
 
 The normal matrix ``H = A^T M A + (l2 + lt) I`` is precomputed once per model (and grown by one
-row and column when a shape is added); each frame solves the box-constrained QP
+row and column when a shape is added), and so is the closed-lip frames' ``H + lw D^T D`` (``D`` the
+shapes' lip-gap rows); each frame solves the box-constrained QP
 ``min 1/2 a^T H a - c^T a`` with ``c = A^T M (F - B0) + lt a_prev`` exactly, by block principal
 pivoting warm-started from the previous frame's active set (compiled: :mod:`.bpp`). A frame costs one
 (3n x k) product plus a few small Cholesky solves; :meth:`BoundedSolver.fit_many` fits a whole
@@ -30,6 +35,7 @@ from ..tolerances import GRAM_RIDGE_REL, KKT_RTOL
 from ..validation import as_array, check_vertices
 from .bpp import BoxQP
 from .model import BlendshapeModel
+from .regularise import LIP_CONTACT_CM, inner_lip_pairs
 
 #: Upper bound on active-set iterations; each one fixes or frees a variable, so 3k is ample.
 MAX_ITER_PER_SHAPE = 3
@@ -181,10 +187,14 @@ class BoundedSolver:
     shape_ridge
         (k,) per-shape weight ``r`` of the pull toward a target (:meth:`solve`'s ``target``; 0 when
         none is given): cm^2 per unit weight^2, like ``l2``. Default none.
+    lip_weight
+        ``lw``: weight of the closed-lip gap term, relative to one vertex's (0: off, the plain
+        least-squares fit). Only the 468-vertex face has the lip pairs; other models ignore it.
     """
 
     def __init__(self, model: BlendshapeModel, vertex_weights: ArrayLike | None = None,
-                 l2: float = 0.0, lt: float = 0.0, shape_ridge: ArrayLike | None = None) -> None:
+                 l2: float = 0.0, lt: float = 0.0, shape_ridge: ArrayLike | None = None,
+                 lip_weight: float = 0.0) -> None:
         n = model.n_vertices
         m = np.ones(n) if vertex_weights is None else as_array("vertex_weights", vertex_weights, np.float64)
         if m.shape != (n,) or np.any(m < 0) or not np.any(m > 0):
@@ -194,7 +204,14 @@ class BoundedSolver:
         r = np.zeros(model.n_shapes) if shape_ridge is None else as_array("shape_ridge", shape_ridge, np.float64)
         if r.shape != (model.n_shapes,) or np.any(r < 0) or not np.isfinite(r).all():
             raise ValueError(f"shape_ridge: expected ({model.n_shapes},) finite >= 0, got shape {r.shape}")
+        if not (np.isfinite(lip_weight) and lip_weight >= 0):
+            raise ValueError(f"lip_weight: expected finite >= 0 (0: off), got {lip_weight}")
         self.shape_ridge = r
+        self.lip_weight = float(lip_weight)
+        # the facing inner-lip pairs (upper, lower) and the gap at which a pair counts as closed
+        self._lips = inner_lip_pairs() if lip_weight > 0 and n == 468 else np.zeros((0, 2), np.int64)
+        nv = model.neutral
+        self._lip_limit = np.linalg.norm(nv[self._lips[:, 0]] - nv[self._lips[:, 1]], axis=1) + LIP_CONTACT_CM
         self.model = model
         self.l2, self.lt = float(l2), float(lt)
         self.mass = m
@@ -206,10 +223,35 @@ class BoundedSolver:
         self._a = eff  # (k, 3n)
         self._am = eff * self._m3  # (k, 3n): rows of A^T M
         self._gram = self._am @ eff.T
+        self._d = self._lip_rows(eff)  # (k, 3p): each shape's change of the pairs' gap vectors
         self._h = self._make_hessian()
         self._qp = BoxQP(self._h)
-        self._qp_geometric: BoxQP | None = None  # without the per-shape pulls (fit_geometric)
+        self._qp_lip = self._make_lip_qp()
+        self._qp_geometric: dict[bool, BoxQP] = {}  # without the per-shape pulls (fit_geometric), by lip term
         self.prev = np.zeros(model.n_shapes)
+
+    def _lip_rows(self, deltas: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(k, 3p) the lip-gap rows of (k, 3n) deltas: upper minus lower vertex, per pair and axis."""
+        d = deltas.reshape(len(deltas), self.model.n_vertices, 3)
+        return (d[:, self._lips[:, 0]] - d[:, self._lips[:, 1]]).reshape(len(deltas), 3 * len(self._lips))
+
+    def _make_lip_qp(self) -> BoxQP | None:
+        return BoxQP(self._h + self.lip_weight * (self._d @ self._d.T)) if len(self._lips) else None
+
+    def _lip_terms(self, frames: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+        """For (T, 3n) frames: which have closed lips (T,), and the lip term's part of c (T, k)
+        (zero rows for the open ones). A frame with NaN is not closed."""
+        f = frames.reshape(len(frames), -1, 3)
+        up, lo = self._lips[:, 0], self._lips[:, 1]
+        gap = f[:, up] - f[:, lo]
+        with np.errstate(invalid="ignore"):
+            closed = (np.linalg.norm(gap, axis=2) <= self._lip_limit).all(axis=1)
+        rest = self._neutral.reshape(-1, 3)
+        extra = np.zeros((len(f), self.k))
+        if closed.any():
+            g = (gap[closed] - (rest[up] - rest[lo])).reshape(int(closed.sum()), -1)
+            extra[closed] = self.lip_weight * (g @ self._d.T)
+        return closed, extra
 
     @property
     def k(self) -> int:
@@ -224,6 +266,8 @@ class BoundedSolver:
     def prev(self, value: ArrayLike) -> None:
         self._prev = np.array(value, np.float64).reshape(self.k)
         self._qp.state[:] = self._qp.pattern(self._prev)
+        if self._qp_lip is not None:
+            self._qp_lip.state[:] = self._qp.state
 
     def add_shape(self, model: BlendshapeModel) -> None:
         """Adopt ``model``, which is this solver's model plus new shapes at the end (incremental Gram)."""
@@ -237,10 +281,12 @@ class BoundedSolver:
         self._am = np.concatenate([self._am, new_m])
         self._gram = gram
         self.shape_ridge = np.concatenate([self.shape_ridge, np.zeros(len(new))])
+        self._d = np.concatenate([self._d, self._lip_rows(new)])
         self._h = self._make_hessian()
         prev = self._prev
         self._qp = BoxQP(self._h)
-        self._qp_geometric = None
+        self._qp_lip = self._make_lip_qp()
+        self._qp_geometric = {}
         self.prev = np.concatenate([prev, np.zeros(len(new))])
         self.model = model
 
@@ -262,10 +308,23 @@ class BoundedSolver:
             c += self.lt * (self.prev if prev is None else prev)
         if target is not None:
             c += self.shape_ridge * np.nan_to_num(np.asarray(target, np.float64))
+        qp = self._qp
+        if self._qp_lip is not None:
+            closed, extra = self._lip_terms(frame.reshape(1, -1))
+            if closed[0]:
+                c += extra[0]
+                qp = self._qp_lip
         # the previous frame's own final pattern is the warm start, unless a ``prev`` is given
-        a = self._qp.solve(c, prev)
+        a = qp.solve(c, prev)
+        self._share_pattern(qp)
         self._prev = a
         return a
+
+    def _share_pattern(self, qp: BoxQP) -> None:
+        """The warm start follows the last frame, whichever of the two problems it was."""
+        for other in (self._qp, self._qp_lip):
+            if other is not None and other is not qp:
+                other.state[:] = qp.state
 
     def solve_many(self, frames: NDArray[np.float64], chain: bool = True,
                    targets: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
@@ -279,16 +338,28 @@ class BoundedSolver:
             c += self.shape_ridge * np.nan_to_num(np.asarray(targets, np.float64))
         if self.k == 0:
             return np.zeros((len(f), 0))
+        closed = np.zeros(len(f), bool)
+        if self._qp_lip is not None:
+            closed, extra = self._lip_terms(f)
+            c += extra
         if self.lt and chain:  # the temporal term needs the previous frame's answer: one at a time
             out = np.empty_like(c)
             prev = self.prev
             for i in range(len(c)):
-                prev = out[i] = self._qp.solve(c[i] + self.lt * prev)
+                qp = self._qp_lip if closed[i] else self._qp
+                prev = out[i] = qp.solve(c[i] + self.lt * prev)
+                self._share_pattern(qp)
             self._prev = prev
             return out
-        out = self._qp.solve_many(c, None if chain else np.zeros(self.k), chain=chain)
+        x0 = None if chain else np.zeros(self.k)
+        if not closed.any():
+            out = self._qp.solve_many(c, x0, chain=chain)
+        else:  # the open and the closed frames, each set chained through itself (the answers are exact)
+            out = np.empty_like(c)
+            out[~closed] = self._qp.solve_many(c[~closed], x0, chain=chain)
+            out[closed] = self._qp_lip.solve_many(c[closed], x0, chain=chain)
         if chain and len(out):
-            self._prev = out[-1]
+            self.prev = out[-1]
         return out
 
     def fit_many(self, frames: ArrayLike, targets: NDArray[np.float64] | None = None) -> SequenceErrors:
@@ -318,12 +389,19 @@ class BoundedSolver:
         f = check_vertices("frame", frame, self.model.n_vertices)
         if not self.shape_ridge.any():
             return self.fit(f, prev=self.prev)
-        if self._qp_geometric is None:
-            self._qp_geometric = BoxQP(self._h - np.diag(self.shape_ridge))
         c = self._am @ (f.reshape(-1) - self._neutral)
         if self.lt:
             c += self.lt * self.prev
-        a = self._qp_geometric.solve(c)
+        closed = False
+        if self._qp_lip is not None:
+            is_closed, extra = self._lip_terms(f.reshape(1, -1))
+            closed = bool(is_closed[0])
+            c += extra[0]
+        qp = self._qp_geometric.get(closed)
+        if qp is None:
+            base = self._qp_lip if closed else self._qp
+            qp = self._qp_geometric[closed] = BoxQP(base.h - np.diag(self.shape_ridge))
+        a = qp.solve(c)
         return self.report(f, a, (self._neutral + a @ self._a).reshape(-1, 3))
 
     def report(self, frame: NDArray[np.float64], a: NDArray[np.float64], recon: NDArray[np.float64]) -> FitResult:
