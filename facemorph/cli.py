@@ -530,7 +530,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     from .retarget.rigs import load_mesh_cm, transfer_model
 
     source = _load_source_model(args.model)
-    tv, tf, units = load_mesh_cm(args.target, args.units)
+    tv, tf, units, tex = load_mesh_cm(args.target, args.units, texture=bool(args.glb))  # one read of the file
     si, ti, info = _correspondences(args, source, tv, tf)
     far_distance = None if args.far_distance is None else float(args.far_distance)
     proxy = args.proxy if args.proxy in ("auto", "off") else _proxy_size(args.proxy)
@@ -544,7 +544,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     out = model.save(args.output)
     written = [str(out)]
     if args.glb:
-        written.append(str(_write_target_glb(Path(args.glb), model, args.target, units)))
+        written.append(str(_write_target_glb(Path(args.glb), model, tex)))
     rep = dt.report
     summary = {"written": written, "shapes": model.n_shapes, "target_vertices": model.n_vertices,
                "target_units": units, "correspondences": info, "constrained": rep.n_constrained,
@@ -561,15 +561,13 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_target_glb(path: Path, model, target: str, units: str) -> Path:
-    """The transferred rig as GLB, with the target's own UVs and texture when it has them (its
-    vertices split at UV seams for glTF: said in the log)."""
+def _write_target_glb(path: Path, model, tex) -> Path:
+    """The transferred rig as GLB, with the target's own UVs and texture ``tex`` when it has them
+    (its vertices split at UV seams for glTF: said in the log)."""
     from .export import write_glb
     from .export.material import textured
-    from .meshio import UNIT_TO_CM
-    from .texture import read_texture, split_at_seams
+    from .texture import split_at_seams
 
-    tex = read_texture(target, model.neutral / UNIT_TO_CM.get(units, 1.0), model.faces)
     if tex is None:
         return write_glb(path, model)
     source, faces, uv = split_at_seams(model.faces, tex.corner_uv)

@@ -36,12 +36,32 @@ UNIT_TO_CM = {"m": 100.0, "cm": 1.0, "mm": 0.1}
 
 def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(V (n, 3) float64, F (m, 3) int64 0-based) from an OBJ or OBJ.gz; ``ValueError`` on bad content."""
+    return _read_obj(path)[:2]
+
+
+@dataclass(frozen=True)
+class ObjTextureParts:
+    """What an OBJ says about its texture, as read with its mesh (:mod:`facemorph.texture` makes it
+    a texture): the bodies of its ``vt`` lines, each triangle corner's ``vt`` index as written (m, 3)
+    (1-based or negative; 0 where a corner has none), and its first ``mtllib``."""
+
+    uv_lines: list[str]
+    corner_vt: NDArray[np.int64]
+    mtllib: str | None
+
+
+def _read_obj(path: str | Path, texture: bool = False
+              ) -> tuple[NDArray[np.float64], NDArray[np.int64], ObjTextureParts | None]:
+    """:func:`read_obj`, and with ``texture`` the file's :class:`ObjTextureParts` from the same pass
+    (the face lines parsed once for both: 3.4 M triangles read twice cost 5 s more)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
     opener = gzip.open if path.suffix == ".gz" else open
     verts: list[str] = []
     polygons: list[str] = []
+    uv_lines: list[str] = []
+    mtllib = None
     try:
         with opener(path, "rt") as fh:
             for line in fh:
@@ -49,9 +69,14 @@ def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
                     verts.append(line[2:])
                 elif line.startswith("f "):
                     polygons.append(line[2:])
-        f = obj_triangles(polygons)
+                elif texture and line.startswith("vt "):
+                    uv_lines.append(line[3:])
+                elif texture and mtllib is None and line.startswith("mtllib "):
+                    mtllib = line.split(maxsplit=1)[1].strip() if len(line.split()) > 1 else None
+        f, corner_vt = obj_triangle_fields(polygons, (0, 1)) if texture else (obj_triangles(polygons), None)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ValueError(f"{path}: not a readable OBJ ({exc})") from None
+    del polygons
     if not verts:
         raise ValueError(f"{path}: no vertices")
     try:
@@ -62,7 +87,7 @@ def read_obj(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         f = np.where(f < 0, f + len(v), f - 1)  # OBJ: 1-based, negative = relative
         if f.min() < 0 or f.max() >= len(v):
             raise ValueError(f"{path}: face indices out of range for {len(v)} vertices")
-    return v, f
+    return v, f, None if corner_vt is None else ObjTextureParts(uv_lines, corner_vt, mtllib)
 
 
 def _corner_fields(polygons: list[str]) -> NDArray[np.int64] | None:
@@ -89,20 +114,29 @@ def obj_triangles(polygons: list[str], field: int = 0) -> NDArray[np.int64]:
     """(m, 3) one index of each triangle corner from OBJ face lines' bodies (``field`` 0: the vertex,
     1: the texture coordinate, 2: the normal; as written: 1-based or negative, 0 where the line has
     none), each polygon fanned from its first corner, in file order."""
+    return obj_triangle_fields(polygons, (field,))[0]
+
+
+def obj_triangle_fields(polygons: list[str], fields: tuple[int, ...]) -> tuple[NDArray[np.int64], ...]:
+    """:func:`obj_triangles` for each of ``fields``, from one parse of the lines."""
     if not polygons:
-        return np.zeros((0, 3), np.int64)
-    fields = _corner_fields(polygons)
-    if fields is not None:
-        rows = fields[:, :, field] if field < fields.shape[2] else np.zeros(fields.shape[:2], np.int64)
-        c = rows.shape[1]
-        return np.stack([np.stack([rows[:, 0], rows[:, i], rows[:, i + 1]], axis=1) for i in range(1, c - 1)],
-                        axis=1).reshape(-1, 3)
-    faces: list[list[int]] = []
+        return tuple(np.zeros((0, 3), np.int64) for _ in fields)
+    parsed = _corner_fields(polygons)
+    if parsed is not None:
+        out = []
+        for field in fields:
+            rows = parsed[:, :, field] if field < parsed.shape[2] else np.zeros(parsed.shape[:2], np.int64)
+            c = rows.shape[1]
+            out.append(np.stack([np.stack([rows[:, 0], rows[:, i], rows[:, i + 1]], axis=1)
+                                 for i in range(1, c - 1)], axis=1).reshape(-1, 3))
+        return tuple(out)
+    faces: list[list[list[int]]] = [[] for _ in fields]
     for line in polygons:  # mixed sizes or formats
         parts = [tok.split("/") for tok in line.split()]
-        idx = [int(t[field]) if len(t) > field and t[field] else 0 for t in parts]
-        faces.extend([idx[0], idx[i], idx[i + 1]] for i in range(1, len(idx) - 1))
-    return np.asarray(faces, np.int64).reshape(-1, 3)
+        for j, field in enumerate(fields):
+            idx = [int(t[field]) if len(t) > field and t[field] else 0 for t in parts]
+            faces[j].extend([idx[0], idx[i], idx[i + 1]] for i in range(1, len(idx) - 1))
+    return tuple(np.asarray(fc, np.int64).reshape(-1, 3) for fc in faces)
 
 
 def write_obj(path: str | Path, vertices: NDArray[np.floating], faces: NDArray[np.integer],
@@ -125,14 +159,21 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
 
     Raises ``ValueError`` naming the file for a missing, empty or unreadable file, or NaN coordinates.
     """
+    return _read_mesh(path)[:2]
+
+
+def _read_mesh(path: str | Path, texture: bool = False
+               ) -> tuple[NDArray[np.float64], NDArray[np.int64], ObjTextureParts | None]:
+    """:func:`read_mesh`, and with ``texture`` an OBJ's :class:`ObjTextureParts` (None for the other formats)."""
     path = Path(path)
     name = path.name.lower()
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
     if path.stat().st_size == 0:
         raise ValueError(f"{path}: empty file")
+    texture_parts = None
     if name.endswith((".obj", ".obj.gz")):
-        v, f = read_obj(path)
+        v, f, texture_parts = _read_obj(path, texture)
     elif name.endswith(MESHLAB_FORMATS):
         import pymeshlab
 
@@ -158,7 +199,7 @@ def read_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64]]
     if not np.isfinite(v).all():
         bad = int((~np.isfinite(v).all(axis=1)).sum())
         raise ValueError(f"{path}: {bad} vertices have NaN or infinite coordinates")
-    return v, f
+    return v, f, texture_parts
 
 
 @dataclass(frozen=True)

@@ -509,7 +509,7 @@ def load_retarget(path: str | Path, source_model=None):
         return load_rig(path)
     if source_model is None:
         raise ValueError("load a target mesh once the capture has a model")
-    v, f, _ = load_mesh_cm(path)
+    v, f, _, _ = load_mesh_cm(path)
     si, ti, _ = correspondences(source_model, v, f)
     model, _ = transfer_model(source_model, v, f, si, ti)
     return model

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from .meshio import ObjTextureParts, _read_mesh, _read_obj
+
 log = logging.getLogger(__name__)
 
 
@@ -42,36 +44,25 @@ def _read_image(path: Path) -> NDArray[np.uint8] | None:
     return _rgb(cv2.imread(str(path), cv2.IMREAD_COLOR))
 
 
-def _obj_texture(path: Path, n_faces: int) -> SurfaceTexture | None:
-    from .meshio import obj_triangles
-
-    uv_lines: list[str] = []
-    polygons: list[str] = []
-    mtllib = None
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            if line.startswith("vt "):
-                uv_lines.append(line[3:])
-            elif line.startswith("f "):
-                polygons.append(line[2:])
-            elif line.startswith("mtllib ") and mtllib is None:
-                mtllib = line.split(maxsplit=1)[1].strip()
-    if not uv_lines or not polygons:
+def _obj_texture(path: Path, parts: ObjTextureParts, n_faces: int) -> SurfaceTexture | None:
+    """The texture an OBJ's :class:`~facemorph.meshio.ObjTextureParts` describe (its MTL's map_Kd)."""
+    if not parts.uv_lines or len(parts.corner_vt) == 0:
         return None
-    c = obj_triangles(polygons, field=1)  # each corner's vt, fanned as read_obj fans the faces
+    c = parts.corner_vt  # each corner's vt, fanned as the faces are
     if len(c) != n_faces:
         return None
     if (c == 0).any():
         log.warning("%s: some faces have no texture coordinates; the texture is not carried", path)
         return None
     try:
-        uv_arr = np.loadtxt(uv_lines, dtype=np.float64, usecols=(0, 1), ndmin=2)
+        uv_arr = np.loadtxt(parts.uv_lines, dtype=np.float64, usecols=(0, 1), ndmin=2)
     except ValueError as exc:
         raise ValueError(f"{path}: bad texture coordinate line ({exc})") from None
     c = np.where(c < 0, c + len(uv_arr), c - 1)
     if c.min() < 0 or c.max() >= len(uv_arr):
         raise ValueError(f"{path}: texture coordinate indices out of range for {len(uv_arr)} vt lines")
     image = None
+    mtllib = parts.mtllib
     if mtllib is not None and (path.parent / mtllib).is_file():
         for line in (path.parent / mtllib).read_text(errors="replace").splitlines():
             if line.strip().startswith("map_Kd"):
@@ -135,14 +126,24 @@ def _gltf_texture(path: Path, vertices: NDArray[np.float64], faces: NDArray[np.i
 
 def read_texture(path: str | Path, vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> SurfaceTexture | None:
     """The texture of the mesh file ``path`` (whose ``vertices`` and ``faces`` :func:`.meshio.read_mesh`
-    gave), or None when it has none (or not one facemorph can carry: said in the log)."""
+    gave), or None when it has none (or not one facemorph can carry: said in the log). With the mesh
+    still to read, :func:`read_textured_mesh` reads an OBJ once for both."""
     path = Path(path)
     name = path.name.lower()
-    if name.endswith(".obj"):
-        return _obj_texture(path, len(faces))
+    if name.endswith((".obj", ".obj.gz")):
+        return _obj_texture(path, _read_obj(path, texture=True)[2], len(faces))
     if name.endswith((".glb", ".gltf")):
         return _gltf_texture(path, vertices, faces)
     return None
+
+
+def read_textured_mesh(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.int64], SurfaceTexture | None]:
+    """(V, F, texture or None): :func:`.meshio.read_mesh` and :func:`read_texture` in one read of the file."""
+    path = Path(path)
+    v, f, parts = _read_mesh(path, texture=True)
+    if parts is not None:
+        return v, f, _obj_texture(path, parts, len(f))
+    return v, f, read_texture(path, v, f)
 
 
 def split_at_seams(faces: NDArray[np.int64], corner_uv: NDArray[np.float64],

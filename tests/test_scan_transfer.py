@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import gzip
+
 import numpy as np
 import pytest
 
 from facemorph.canonical import load_canonical_face
+from facemorph.meshio import write_obj
 from facemorph.retarget.scan import ProxyMap, ProxyTransfer, make_transfer, prepare_target
 from facemorph.retarget.transfer import DeformationTransfer
 from facemorph.synthetic import expression_fields
@@ -236,22 +239,19 @@ def test_a_textured_target_keeps_its_uvs_and_image_in_the_glb(tmp_path, kind):
     textured_rig(tmp_path, kind)
 
 
-def textured_rig(tmp_path, kind: str):
-    """Transfer onto a textured target (an OBJ with a UV seam and an MTL, or a textured GLB) through
-    the command line; check the GLB it writes; return its path."""
+def _textured_target(tmp_path, kind: str):
+    """A textured face in ``tmp_path``: an OBJ with a UV seam and an MTL (``obj``, or gzipped:
+    ``obj.gz``) or a textured GLB (``glb``); (its path, the corner UVs it holds, its image)."""
     import cv2
 
-    from facemorph.cli import main
-    from facemorph.export import read_glb, write_glb
+    from facemorph.export import write_glb
     from facemorph.export.material import textured
-    from tests.test_export import validate
 
-    _, source_path, pairs = _source_model(tmp_path)
     face = load_canonical_face()
     v, f = face.vertices, face.faces
     uv = (v[:, :2] - v[:, :2].min(axis=0)) / np.ptp(v[:, :2], axis=0)
     image = _texture_image()
-    if kind == "obj":
+    if kind.startswith("obj"):
         # an OBJ whose left half has its own UV island: a seam down the middle (two UVs per vertex there)
         corner = uv[f].copy()
         left = v[f][:, :, 0].mean(axis=1) < 0
@@ -264,15 +264,44 @@ def textured_rig(tmp_path, kind: str):
         corners = inverse.reshape(-1, 3) + 1
         lines += [f"f {a + 1}/{ta} {b + 1}/{tb} {c + 1}/{tc}"
                   for (a, b, c), (ta, tb, tc) in zip(f, corners, strict=True)]
-        target = tmp_path / "head.obj"
-        target.write_text("\n".join(lines) + "\n")
-        want_uv = corner
-    else:
-        from facemorph.blendshapes import BlendshapeModel
+        target = tmp_path / f"head.{kind}"
+        with (gzip.open if kind.endswith(".gz") else open)(target, "wt") as fh:
+            fh.write("\n".join(lines) + "\n")
+        return target, corner, image
+    from facemorph.blendshapes import BlendshapeModel
 
-        plain = BlendshapeModel(v, f, np.ones((1, 468)), ["face"])
-        target = write_glb(tmp_path / "head.glb", plain, material=textured(image, uv))
-        want_uv = uv[f]
+    plain = BlendshapeModel(v, f, np.ones((1, 468)), ["face"])
+    return write_glb(tmp_path / "head.glb", plain, material=textured(image, uv)), uv[f], image
+
+
+@pytest.mark.parametrize("kind", ["obj", "obj.gz", "glb"])
+def test_one_read_gives_the_mesh_and_its_texture(tmp_path, kind):
+    from facemorph.meshio import read_mesh
+    from facemorph.texture import read_texture, read_textured_mesh
+
+    target, want_uv, image = _textured_target(tmp_path, kind)
+    v, f, tex = read_textured_mesh(target)
+    rv, rf = read_mesh(target)
+    assert np.array_equal(v, rv) and np.array_equal(f, rf)
+    assert np.allclose(tex.corner_uv, want_uv, atol=1e-6) and np.array_equal(tex.image, image)
+    apart = read_texture(target, rv, rf)  # the texture on its own: the same
+    assert np.array_equal(apart.corner_uv, tex.corner_uv) and np.array_equal(apart.image, tex.image)
+    plain = tmp_path / "plain.obj"  # no vt lines: no texture, the same mesh
+    write_obj(plain, rv, rf)
+    pv, pf, none = read_textured_mesh(plain)
+    assert none is None and np.array_equal(pf, rf) and np.allclose(pv, rv, atol=1e-6)
+
+
+def textured_rig(tmp_path, kind: str):
+    """Transfer onto a textured target (an OBJ with a UV seam and an MTL, or a textured GLB) through
+    the command line; check the GLB it writes; return its path."""
+    from facemorph.cli import main
+    from facemorph.export import read_glb
+    from tests.test_export import validate
+
+    _, source_path, pairs = _source_model(tmp_path)
+    f = load_canonical_face().faces
+    target, want_uv, image = _textured_target(tmp_path, kind)
     out = tmp_path / "rig.glb"
     assert main(["transfer", str(source_path), "--target", str(target), "--correspondences", str(pairs),
                  "--units", "cm" if kind == "obj" else "m", "-o", str(tmp_path / "rig.npz"), "--glb", str(out)]) == 0

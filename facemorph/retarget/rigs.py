@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +31,9 @@ from .correspondence import (
 from .mapping import ConversionMap
 from .matching import match_by_geometry
 from .transfer import DeformationTransfer
+
+if TYPE_CHECKING:
+    from ..texture import SurfaceTexture
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +62,16 @@ def to_cm(vertices: NDArray[np.float64], units: str, what: str) -> tuple[float, 
     return UNIT_TO_CM[units], units
 
 
-def load_mesh_cm(path: str | Path, units: str = "auto") -> tuple[NDArray[np.float64], NDArray[np.int64], str]:
-    """(V cm, F, units of the file) of a target mesh; vertex order kept."""
-    v, f = read_mesh(path)
+def load_mesh_cm(path: str | Path, units: str = "auto", texture: bool = False
+                 ) -> tuple[NDArray[np.float64], NDArray[np.int64], str, SurfaceTexture | None]:
+    """(V cm, F, units of the file, texture) of a target mesh; vertex order kept. The texture (UVs
+    and image: :func:`facemorph.texture.read_textured_mesh`, the same read of the file) only when
+    ``texture`` is asked for and the file has one; else None."""
+    from ..texture import read_textured_mesh
+
+    v, f, tex = read_textured_mesh(path) if texture else (*read_mesh(path), None)
     factor, units = to_cm(v, units, str(path))
-    return v * factor, f, units
+    return v * factor, f, units, tex
 
 
 def load_rig(path: str | Path, units: str = "auto") -> BlendshapeModel:
