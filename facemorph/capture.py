@@ -122,11 +122,14 @@ class CaptureSettings:
     #: what a generated shape is made of, and its Laplacian smoothing, cm^2 (GenerationSettings)
     source: str = GenerationSettings.source
     smoothing: float = GenerationSettings.smoothing
+    #: the closed-lip gap's weight in the fit of the finished model: the final refit, and every frame
+    #: of a frozen model's take (GenerationSettings.lip_fit; 0: off)
+    lip_fit: float = GenerationSettings.lip_fit
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
                                   groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior,
-                                  source=self.source, smoothing=self.smoothing)
+                                  source=self.source, smoothing=self.smoothing, lip_fit=self.lip_fit)
 
     def __post_init__(self) -> None:
         """Every value is checked here, before any model loads (messages name the field)."""
@@ -701,6 +704,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
     if freeze and cap.generator is not None:
         cap.generator.generate = False
         cap.generator.settings.refine_every = 0
+        cap.generator.solver = cap.generator.output_solver()  # a finished model's fit, closed-lip term and all
     skip = previous.n_frames if previous is not None and not source.live else 0
     q: queue.Queue = queue.Queue(maxsize=8)
     stage = cap.make_stage()

@@ -108,6 +108,7 @@ def test_a_poor_geometric_match_warns(caplog):
     (["--filter-min-cutoff", "0"], "--filter-min-cutoff: expected > 0 Hz"),
     (["--score-prior", "-2"], "--score-prior: expected >= 0"),
     (["--smoothing", "-0.1"], "--smoothing: expected >= 0 cm^2"),
+    (["--lip-fit", "-1"], "--lip-fit: expected finite >= 0"),
 ])
 def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, capsys, args, flag):
     import time
@@ -123,9 +124,34 @@ def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, c
 def test_the_generation_flags_reach_the_capture_generator(verb):
     from facemorph.cli import _capture_settings, build_parser
 
-    args = build_parser().parse_args([verb, "clip.mp4", "-o", "out", "--source", "delta", "--smoothing", "0.25"])
+    args = build_parser().parse_args([verb, "clip.mp4", "-o", "out", "--source", "delta", "--smoothing", "0.25",
+                                      "--lip-fit", "2"])
     generation = _capture_settings(args).generation()
     assert generation.source == "delta" and generation.smoothing == pytest.approx(0.25)
+    assert generation.lip_fit == pytest.approx(2.0)
+
+
+def test_fit_with_a_model_takes_the_lip_fit_weight(tmp_path, capsys):
+    from facemorph.blendshapes import fit_sequence
+    from facemorph.files import load_npz
+
+    model = _session().model
+    rng = np.random.default_rng(3)
+    frames = model.evaluate(rng.uniform(0, 1, (12, model.n_shapes))) + rng.normal(0, 0.02, (12, 468, 3))
+    frames[::2] = model.neutral + rng.normal(0, 0.02, (6, 468, 3))  # lips closed in every other frame
+    model_path = model.save(tmp_path / "m.npz")
+    seq = tmp_path / "seq.npz"
+    np.savez(seq, frames=frames, faces=model.faces, neutral=model.neutral)
+    for weight in ("0", "4"):
+        out = tmp_path / f"w{weight}.npz"
+        assert main(["fit", str(model_path), str(seq), "-o", str(out), "--lip-fit", weight]) == 0
+        want = fit_sequence(model, frames, lip_fit=float(weight)).weights
+        assert np.allclose(load_npz(out)["weights"], want, atol=1e-6)
+    assert not np.allclose(load_npz(tmp_path / "w0.npz")["weights"], load_npz(tmp_path / "w4.npz")["weights"],
+                           atol=1e-6)  # the term changed the closed frames' fit
+    assert main(["fit", str(model_path), str(seq), "-o", str(tmp_path / "bad.npz"), "--lip-fit", "nan"]) == 2
+    err = capsys.readouterr().err
+    assert "--lip-fit: expected finite >= 0" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_fit_takes_only_the_flags_it_uses(tmp_path, capsys):
