@@ -26,9 +26,9 @@ interpolates is smooth. So:
    triangles of its own connected piece (an eyelid never reads the eyeball under it).
 
 Both cores stay busy: pymeshlab's filters and libigl's queries let go of the GIL, so the full mesh's
-inspection runs on a thread beside the preparation, the topology count on a copy beside the merge, the
-carry-back map beside the factorisation, and the two halves of the decimation in two processes. Large
-NumPy arrays get ordinary pages (:func:`facemorph.memory.ordinary_pages`).
+inspection runs on a thread beside the preparation, the topology count on a copy beside the merge
+and the pieces, the carry-back map beside the factorisation, and the two halves of the decimation in
+two processes. Large NumPy arrays get ordinary pages (:func:`facemorph.memory.ordinary_pages`).
 """
 
 from __future__ import annotations
@@ -167,18 +167,21 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
         n1 = ms.current_mesh().vertex_number()
         ms.meshing_remove_unreferenced_vertices()
         n2 = ms.current_mesh().vertex_number()
+        # the solve mesh and its pieces while the count runs: a two-manifold target needs no repair
+        vs, fs = _arrays(ms)
+        label = pieces_of(len(vs), fs)
         found = measuring.result()
     del measured
     nm_edges, nm_vertices = int(found["non_two_manifold_edges"]), int(found["non_two_manifold_vertices"])
-    if nm_edges or nm_vertices:  # a two-manifold mesh needs no repair (and the filters cost seconds)
+    if nm_edges or nm_vertices:  # else no repair (the filters cost seconds), and the arrays stand
         ms.meshing_repair_non_manifold_edges()
         ms.meshing_repair_non_manifold_vertices()
         ms.meshing_remove_unreferenced_vertices()
+        vs, fs = _arrays(ms)
+        label = pieces_of(len(vs), fs)
     # holes are counted on a two-manifold surface (pymeshlab gives -1 otherwise): after the repair then
     holes = found if found["number_holes"] >= 0 else ms.get_topological_measures()
-    vs, fs = _arrays(ms)
     n = len(vs)
-    label = pieces_of(n, fs)
     pieces = int(label.max()) + 1 if n else 0
     sizes = np.bincount(label, minlength=pieces)
     small = sizes < SMALL_PIECE_SHARE * n
