@@ -72,7 +72,8 @@ def _read_obj(path: str | Path, texture: bool = False
                 elif texture and line.startswith("vt "):
                     uv_lines.append(line[3:])
                 elif texture and mtllib is None and line.startswith("mtllib "):
-                    mtllib = line.split(maxsplit=1)[1].strip() if len(line.split()) > 1 else None
+                    named = line.split(maxsplit=1)
+                    mtllib = named[1].strip() if len(named) > 1 else None
         f, corner_vt = obj_triangle_fields(polygons, (0, 1)) if texture else (obj_triangles(polygons), None)
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise ValueError(f"{path}: not a readable OBJ ({exc})") from None

@@ -104,7 +104,7 @@ def lip_gap_error_mm(actual: NDArray[np.floating], expected: NDArray[np.floating
     facing inner-lip vertex pairs, on the frames whose ``expected`` lips are closed (every pair's gap
     at most ``neutral``'s plus ``contact_cm``, default the lip-contact constraint's 0.1 cm). Returns
     (error mm, number of closed frames); (NaN, 0) when no frame is closed. (T, 468, 3) cm in."""
-    from .blendshapes.regularise import LIP_CONTACT_CM, inner_lip_pairs
+    from .blendshapes.regularise import LIP_CONTACT_CM, closed_gap_limit, inner_lip_pairs
 
     a, b = _meshes(actual, expected)
     if a.ndim == 2:
@@ -115,8 +115,8 @@ def lip_gap_error_mm(actual: NDArray[np.floating], expected: NDArray[np.floating
     p = inner_lip_pairs()
     gap_b = np.linalg.norm(b[:, p[:, 0]] - b[:, p[:, 1]], axis=2)
     gap_a = np.linalg.norm(a[:, p[:, 0]] - a[:, p[:, 1]], axis=2)
-    rest = np.linalg.norm(n[p[:, 0]] - n[p[:, 1]], axis=1)
-    closed = (gap_b <= rest + (LIP_CONTACT_CM if contact_cm is None else contact_cm)).all(axis=1)
+    limit = closed_gap_limit(n, p, LIP_CONTACT_CM if contact_cm is None else contact_cm)
+    closed = (gap_b <= limit).all(axis=1)
     if not closed.any():
         return float("nan"), 0
     return float(10.0 * np.abs(gap_a - gap_b)[closed].mean()), int(closed.sum())

@@ -116,6 +116,14 @@ def inner_lip_pairs() -> NDArray[np.int64]:
     return np.stack([upper, lower], axis=1)
 
 
+def closed_gap_limit(neutral: NDArray[np.float64], pairs: NDArray[np.int64],
+                     contact_cm: float = LIP_CONTACT_CM) -> NDArray[np.float64]:
+    """(p,) cm: a facing inner-lip pair is closed in a frame when its gap there is at most this, its
+    gap in ``neutral`` (n, 3) cm plus ``contact_cm`` (the one test of the contact constraint, the
+    fit's closed-lip term and the lip-gap metric)."""
+    return np.linalg.norm(neutral[pairs[:, 0]] - neutral[pairs[:, 1]], axis=1) + contact_cm
+
+
 def apply_lip_contact(delta: NDArray[np.float64], raw: NDArray[np.float64], frame: NDArray[np.float64],
                       neutral: NDArray[np.float64], pairs: NDArray[np.int64],
                       contact_cm: float = LIP_CONTACT_CM) -> NDArray[np.float64]:
@@ -129,8 +137,7 @@ def apply_lip_contact(delta: NDArray[np.float64], raw: NDArray[np.float64], fram
         return np.array(delta, np.float64)
     out = np.array(delta, np.float64)
     up, lo = pairs[:, 0], pairs[:, 1]
-    rest = np.linalg.norm(neutral[up] - neutral[lo], axis=1)
-    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) <= rest + contact_cm
+    closed = np.linalg.norm(frame[up] - frame[lo], axis=1) <= closed_gap_limit(neutral, pairs, contact_cm)
     if not closed.any():
         return out
     up, lo = up[closed], lo[closed]

@@ -35,7 +35,7 @@ from ..tolerances import GRAM_RIDGE_REL, KKT_RTOL
 from ..validation import as_array, check_vertices
 from .bpp import BoxQP
 from .model import BlendshapeModel
-from .regularise import LIP_CONTACT_CM, inner_lip_pairs
+from .regularise import closed_gap_limit, inner_lip_pairs
 
 #: Upper bound on active-set iterations; each one fixes or frees a variable, so 3k is ample.
 MAX_ITER_PER_SHAPE = 3
@@ -211,7 +211,8 @@ class BoundedSolver:
         # the facing inner-lip pairs (upper, lower) and the gap at which a pair counts as closed
         self._lips = inner_lip_pairs() if lip_weight > 0 and n == 468 else np.zeros((0, 2), np.int64)
         nv = model.neutral
-        self._lip_limit = np.linalg.norm(nv[self._lips[:, 0]] - nv[self._lips[:, 1]], axis=1) + LIP_CONTACT_CM
+        self._lip_limit = closed_gap_limit(nv, self._lips)
+        self._lip_rest = nv[self._lips[:, 0]] - nv[self._lips[:, 1]]  # (p, 3) the neutral's gap vectors
         self.model = model
         self.l2, self.lt = float(l2), float(lt)
         self.mass = m
@@ -246,10 +247,9 @@ class BoundedSolver:
         gap = f[:, up] - f[:, lo]
         with np.errstate(invalid="ignore"):
             closed = (np.linalg.norm(gap, axis=2) <= self._lip_limit).all(axis=1)
-        rest = self._neutral.reshape(-1, 3)
         extra = np.zeros((len(f), self.k))
         if closed.any():
-            g = (gap[closed] - (rest[up] - rest[lo])).reshape(int(closed.sum()), -1)
+            g = (gap[closed] - self._lip_rest).reshape(int(closed.sum()), -1)
             extra[closed] = self.lip_weight * (g @ self._d.T)
         return closed, extra
 
