@@ -56,6 +56,7 @@ SPARSE_SHAPES = 35
 METHODS = {
     "default": GenerationSettings(),
     "default, fitted without the closed-lip term": GenerationSettings(lip_fit=0.0),
+    "default, fitted in [0, 1] (no overdrive)": GenerationSettings(overdrive=1.0),
     "paper, tolerance 10 cm^2": GenerationSettings(policy="paper", tolerance_sse=10.0),
     "paper, tolerance 50 cm^2": GenerationSettings(policy="paper", tolerance_sse=50.0),
 }
@@ -127,7 +128,8 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
     t0 = time.perf_counter()
     model, _ = autogen(train, faces, settings=settings)
     online = (time.perf_counter() - t0) / split
-    held = fit_sequence(model, test, lip_fit=(settings or GenerationSettings()).lip_fit)
+    fit_settings = settings or GenerationSettings()
+    held = fit_sequence(model, test, lip_fit=fit_settings.lip_fit, overdrive=fit_settings.overdrive)
     recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
     e = rms_mm(recon, test_clean)
     k = model.n_shapes

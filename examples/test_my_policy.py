@@ -23,7 +23,7 @@ def test_my_policy_keeps_the_lips(synthetic_performance, facemorph_record):
     perf = synthetic_performance(seed=1, shapes=6, noise_mm=0.5)
     model, _ = autogen(perf.frames[:200], perf.faces, perf.neutral, POLICY)
     held = fit_sequence(model, perf.frames[200:])
-    assert_weights_valid(held.weights, model.n_shapes)
+    assert_weights_valid(held.weights, model.n_shapes, upper=held.upper)  # the fit's bounds (overdrive)
     recon = model.evaluate(np.nan_to_num(held.weights))
     assert_meshes_close(recon, perf.clean[200:], rms_mm=1.5, region="lips", name="held-out frames")
     gap_mm, closed = lip_gap_error_mm(recon, perf.clean[200:], perf.neutral)

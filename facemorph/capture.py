@@ -125,11 +125,14 @@ class CaptureSettings:
     #: the closed-lip gap's weight in the fit of the finished model: the final refit, and every frame
     #: of a frozen model's take (GenerationSettings.lip_fit; 0: off)
     lip_fit: float = GenerationSettings.lip_fit
+    #: how far past 1 the finished model's generated shapes may go in that fit (GenerationSettings.overdrive)
+    overdrive: float = GenerationSettings.overdrive
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
                                   groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior,
-                                  source=self.source, smoothing=self.smoothing, lip_fit=self.lip_fit)
+                                  source=self.source, smoothing=self.smoothing, lip_fit=self.lip_fit,
+                                  overdrive=self.overdrive)
 
     def __post_init__(self) -> None:
         """Every value is checked here, before any model loads (messages name the field)."""

@@ -169,7 +169,7 @@ def cmd_autogen(args: argparse.Namespace) -> int:
         settings = GenerationSettings(policy=args.policy, threshold_mm=args.threshold,
                                       tolerance_sse=args.tolerance_sse, groups=args.groups,
                                       max_shapes=args.max_shapes, source=args.source, smoothing=args.smoothing,
-                                      lip_fit=args.lip_fit)
+                                      lip_fit=args.lip_fit, overdrive=args.overdrive)
     except ValueError as exc:
         raise _flag_error(exc) from None
     seq = load_sequence(args.sequence, allow_gaps=args.gaps)
@@ -194,8 +194,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise UserError(f"{args.sequence}: frames have {seq.frames.shape[1]} vertices, "
                         f"the model {args.model} has {model.n_vertices}")
     try:
-        fit = fit_sequence(model, seq.frames, lip_fit=args.lip_fit)
-    except ValueError as exc:  # a bad --lip-fit, by its flag
+        fit = fit_sequence(model, seq.frames, lip_fit=args.lip_fit, overdrive=args.overdrive)
+    except ValueError as exc:  # a bad --lip-fit or --overdrive, by its flag
         raise _flag_error(exc) from None
     save_npz(args.output, {"weights": fit.weights, "rms_mm": fit.rms_mm, "valid": fit.valid,
                            "names": np.array(model.names, dtype=np.str_)})
@@ -214,7 +214,7 @@ FLAG_OF = {"threshold_mm": "--threshold", "tolerance_sse": "--tolerance-sse", "p
            "threads": "--threads", "orientation": "--orientation", "rotate": "--rotate", "mirror": "--mirror",
            "max_frames": "--max-frames", "stream": "--stream", "backend": "--backend", "rig": "--rig",
            "rig_transfer": "--rig-transfer", "score_prior": "--score-prior", "smoothing": "--smoothing",
-           "source": "--source", "lip_fit": "--lip-fit"}
+           "source": "--source", "lip_fit": "--lip-fit", "overdrive": "--overdrive"}
 
 
 def _flag_error(exc: ValueError) -> UserError:
@@ -700,14 +700,18 @@ def _add_generation_args(p: argparse.ArgumentParser) -> None:
                    help="cap on the generated shapes (the correctives, with the rig)")
     p.add_argument("--source", choices=SOURCES, default=d.source, help="new shapes from the residual or full delta")
     p.add_argument("--smoothing", type=float, default=d.smoothing, help="Laplacian smoothing, cm^2 (0: off)")
-    _add_lip_fit_arg(p)
+    _add_output_fit_args(p)
 
 
-def _add_lip_fit_arg(p: argparse.ArgumentParser) -> None:
+def _add_output_fit_args(p: argparse.ArgumentParser) -> None:
+    """The finished model's fit: the closed-lip term and the generated shapes' overdrive."""
     from .blendshapes.generation import GenerationSettings
 
     p.add_argument("--lip-fit", type=float, default=GenerationSettings.lip_fit,
                    help="weight of the closed-lip gap in the finished model's fit (frames whose lips touch; 0: off)")
+    p.add_argument("--overdrive", type=float, default=GenerationSettings.overdrive,
+                   help="how far past 1 (the learning take's extreme) the finished model's generated shapes may go "
+                        "in its fit (1: [0, 1]); named shapes stay in [0, 1]")
 
 
 def _add_correspondence_args(p: argparse.ArgumentParser) -> None:
@@ -805,7 +809,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     # a frozen model: no generation or rig flags; with a session, what shapes the new frames
-    _add_lip_fit_arg(p)
+    _add_output_fit_args(p)
     _add_filter_args(p)
     _add_source_args(p)
     p.set_defaults(func=cmd_fit)

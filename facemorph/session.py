@@ -10,7 +10,7 @@ key                    shape, dtype                meaning
 ``model.*``            see BlendshapeModel.arrays  neutral, deltas, names, faces, group_weights, ...
 ``timestamps``         (T,) float64                seconds
 ``found``              (T,) bool                   a face was found and fitted
-``weights``            (T, k) float32              in [0, 1]; NaN rows where no face
+``weights``            (T, k) float32              in [0, 1], generated ones to settings["overdrive"]; NaN: no face
 ``pose``               (T, 4, 4) float64           face frame -> camera frame, cm; NaN where no face
 ``rms_mm``, ``max_mm``  (T,) float64               fit error per frame, mm; NaN where no face
 ``sse_cm2``            (T,) float64                the paper's sum of squared errors, cm^2
@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from .blendshapes.model import BlendshapeModel
 from .files import load_npz, save_npz, scalar_int
+from .tolerances import WEIGHT_BOX_TOL
 
 SESSION_FORMAT_VERSION = 2
 PER_FRAME = ("timestamps", "found", "weights", "pose", "rms_mm", "max_mm", "sse_cm2", "group_rms_mm")
@@ -115,8 +116,11 @@ class Session:
             raise ValueError(f"arkit_rest: expected shape (52,), got {np.shape(self.arkit_rest)}")
         w = np.asarray(self.weights)
         ok = np.isfinite(w)
-        if ok.any() and (w[ok].min() < 0 or w[ok].max() > 1):
-            raise ValueError("weights: expected values in [0, 1]")
+        # the finished model's fit lets generated shapes past 1, up to the take's overdrive
+        upper = max(1.0, float(self.settings.get("overdrive", 1.0)))
+        if ok.any() and (w[ok].min() < 0 or w[ok].max() > upper + WEIGHT_BOX_TOL):
+            raise ValueError(f"weights: expected values in [0, {upper:g}] (the overdrive), got "
+                             f"{w[ok].min():.4g}..{w[ok].max():.4g}")
 
     @property
     def n_frames(self) -> int:

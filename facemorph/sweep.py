@@ -149,7 +149,7 @@ def run_one(data: dict[str, Any], settings: dict[str, Any], held_out: float) -> 
     split = max(2, round(len(frames) * (1 - held_out)))
     gen_settings = GenerationSettings(**{k: v for k, v in settings.items() if k in GENERATION_KEYS})
     model, fit = autogen(frames[:split], data["faces"], data["neutral"], gen_settings)
-    held = fit_sequence(model, frames[split:], lip_fit=gen_settings.lip_fit)
+    held = fit_sequence(model, frames[split:], lip_fit=gen_settings.lip_fit, overdrive=gen_settings.overdrive)
     recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
     e = rms_mm(recon, clean[split:])
     gap, _ = lip_gap_error_mm(recon, clean[split:], model.neutral)

@@ -91,9 +91,12 @@ def assert_meshes_close(actual: NDArray[np.floating], expected: NDArray[np.float
     return measured
 
 
-def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = None, name: str = "weights") -> None:
-    """Assert the library's rules for (T, k) weights: every finite weight in [0, 1] (up to 1e-9), NaN
-    only as whole rows (frames without a face), and ``n_shapes`` columns when given."""
+def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = None, name: str = "weights",
+                         upper: float | NDArray[np.floating] = 1.0) -> None:
+    """Assert the library's rules for (T, k) weights: every finite weight in [0, ``upper``] (up to
+    1e-9; ``upper`` a number or (k,) per shape: a finished model's fit lets generated shapes go to
+    its overdrive, ``GenerationSettings.overdrive``), NaN only as whole rows (frames without a
+    face), and ``n_shapes`` columns when given."""
     w = np.asarray(weights, np.float64)
     problems = []
     if w.ndim != 2:
@@ -106,11 +109,14 @@ def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = N
         problems.append(f"rows {partial[:5].tolist()} are partly NaN (a gap is a whole NaN row)")
     if np.isinf(w).any():
         problems.append(f"{int(np.isinf(w).sum())} infinite values")
-    fin = w[np.isfinite(w)]
     tol = WEIGHT_BOX_TOL
-    if fin.size and (fin.min() < -tol or fin.max() > 1 + tol):
-        bad = np.argwhere(np.isfinite(w) & ((w < -tol) | (w > 1 + tol)))[:5]
-        problems.append("outside [0, 1]: " + ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in bad))
+    hi = np.broadcast_to(np.asarray(upper, np.float64), w.shape[1:])
+    with np.errstate(invalid="ignore"):
+        out = np.isfinite(w) & ((w < -tol) | (w > hi + tol))
+    if out.any():
+        shown = "[0, 1]" if np.all(hi == 1.0) else "[0, upper]"
+        shown += ": " + ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in np.argwhere(out)[:5])
+        problems.append(f"outside {shown}")
     record(f"{name}.frames", len(w))
     if problems:
         raise AssertionError(f"{name} invalid: " + "; ".join(problems))

@@ -60,18 +60,25 @@ def test_noise_free_combinations_recovered_exactly(field_model):
 
 
 def test_bounds_always_hold_and_match_lsq_linear():
+    from facemorph.blendshapes.bpp import BoxQP
+
     rng = np.random.default_rng(2)
     for trial in range(100):
         k = int(rng.integers(1, 25))
         a = rng.normal(size=(int(rng.integers(k, 60)), k))
         b = rng.normal(size=len(a)) * 3
         ridge = float(rng.choice([0.0, 0.1]))
-        x = solve_box_qp(a.T @ a + ridge * np.eye(k), a.T @ b, x0=rng.uniform(0, 1, k) if trial % 2 else None)
+        # every third trial, per-shape upper bounds (a finished model's overdrive)
+        hi = np.where(rng.random(k) < 0.5, 1.0, rng.uniform(1.0, 3.0, k)) if trial % 3 == 0 else np.ones(k)
+        h, c = a.T @ a + ridge * np.eye(k), a.T @ b
         aug = np.vstack([a, np.sqrt(ridge) * np.eye(k)]) if ridge else a
-        ref = lsq_linear(aug, np.concatenate([b, np.zeros(k)]) if ridge else b, bounds=(0, 1),
+        ref = lsq_linear(aug, np.concatenate([b, np.zeros(k)]) if ridge else b, bounds=(np.zeros(k), hi),
                          method="bvls", tol=1e-12).x
-        assert x.min() >= 0 and x.max() <= 1
-        assert np.abs(x - ref).max() < 1e-9
+        qp = BoxQP(h, hi=hi)  # the compiled kernel, one frame and a batch
+        for x in (solve_box_qp(h, c, 0.0, hi, x0=rng.uniform(0, 1, k) if trial % 2 else None), qp.solve(c),
+                  *qp.solve_many(np.stack([c, c]), chain=False)):
+            assert x.min() >= 0 and np.all(x <= hi)
+            assert np.abs(x - ref).max() < 1e-9
 
 
 def test_temporal_term_pulls_toward_previous(field_model):
@@ -115,6 +122,56 @@ def lip_frames(field_model):
     closed = np.array([_lips_closed(f, field_model.neutral) for f in frames])
     assert closed.any() and not closed.all()
     return frames, closed
+
+
+def _rig_and_corrective(face) -> BlendshapeModel:
+    """Two shapes on disjoint vertices: a generated one (group "face", the brows) and an ARKit rig
+    one (the jaw)."""
+    from facemorph.blendshapes.template import RIG_GROUP
+
+    fields = expression_fields()
+    d = np.stack([fields["brow_raise"], fields["jaw_open"]])
+    assert not (np.abs(d[0]).sum(axis=1) * np.abs(d[1]).sum(axis=1)).any()  # disjoint: the fits decouple
+    return BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((2, 468)),
+                           group_names=["face", RIG_GROUP], deltas=d, names=["shape001_face", "jawOpen"],
+                           shape_group=np.array([0, 1]))
+
+
+def test_overdrive_lets_generated_shapes_past_one_and_keeps_the_rig_in_the_box(face):
+    model = _rig_and_corrective(face)
+    frames = model.evaluate(np.array([[2.0, 1.6], [0.5, 0.4]]))
+    over = fit_sequence(model, frames, l2=0.0, lip_fit=0.0, overdrive=3.0).weights.astype(np.float64)
+    boxed = fit_sequence(model, frames, l2=0.0, lip_fit=0.0, overdrive=1.0).weights.astype(np.float64)
+    # the generated shape reaches the frame's 2.0; the rig's jawOpen stays at 1 (its full extent)
+    assert abs(over[0, 0] - 2.0) < 1e-4 and abs(over[0, 1] - 1.0) < 1e-6
+    assert np.abs(boxed[0] - 1.0).max() < 1e-6
+    # inside the box nothing changes
+    assert np.abs(over[1] - [0.5, 0.4]).max() < 1e-4 and np.abs(boxed[1] - over[1]).max() < 1e-6
+    a = model.effective_deltas().reshape(2, -1).T
+    ref = lsq_linear(a, (frames[0] - model.neutral).reshape(-1), bounds=([0, 0], [3.0, 1.0]), method="bvls",
+                     tol=1e-12).x
+    assert np.abs(over[0] - ref).max() < 1e-6
+
+
+def test_overdrive_is_only_in_the_finished_models_fit(face):
+    model = _rig_and_corrective(face)
+    gen = AutoGenerator(model, GenerationSettings(overdrive=2.0))
+    assert np.array_equal(gen.solver.upper, [1.0, 1.0])  # growth and refinement: weight 1 is the extreme
+    assert np.array_equal(gen.output_solver().upper, [2.0, 1.0])
+    assert np.array_equal(AutoGenerator(model, GenerationSettings(overdrive=1.0)).output_solver().upper, [1.0, 1.0])
+
+
+@pytest.mark.parametrize("bad", [0.5, np.nan, np.inf, -1.0])
+def test_bad_overdrive_is_refused(bad):
+    with pytest.raises(ValueError, match="overdrive: expected finite >= 1"):
+        GenerationSettings(overdrive=bad)
+
+
+@pytest.mark.parametrize("upper, match", [(0.9, r"finite and >= 1"), (np.nan, r"finite and >= 1"),
+                                          ([1.0, 2.0], r"expected a number or \(7,\) values")])
+def test_bad_upper_bounds_are_refused(field_model, upper, match):
+    with pytest.raises(ValueError, match="^upper: .*" + match):
+        BoundedSolver(field_model, upper=upper)
 
 
 def test_closed_lip_term_matches_lsq_linear(field_model, lip_frames):

@@ -118,7 +118,14 @@ def test_weights_in_bounds_and_gaps_are_nan(demo_clip, tmp_path):
     assert session.found.tolist() == [i < 70 or i >= 80 for i in range(120)]
     w = session.weights
     assert np.isnan(w[70:80]).all() and np.isfinite(w[80:]).all()
-    assert np.nanmin(w) >= 0 and np.nanmax(w) <= 1
+    # the rig's shapes in [0, 1]; generated ones up to the finished model's overdrive
+    from facemorph.blendshapes.template import rig_group
+    from facemorph.testing import assert_weights_valid
+
+    rig = session.model.shape_group == rig_group(session.model)
+    assert rig.any() and session.settings["overdrive"] > 1
+    assert_weights_valid(w, session.model.n_shapes, upper=np.where(rig, 1.0, session.settings["overdrive"]))
+    assert np.nanmax(w[:, rig]) <= 1.0 + 1e-9
     assert np.isnan(session.pose[70:80]).all()
 
 
@@ -180,19 +187,21 @@ def test_live_mode_counts_drops_when_a_stage_is_slow(monkeypatch, demo_clip):
 
     real_call = tracker_mod.FaceTracker.__call__
 
+    calls = []
+
     def slow(self, image, timestamp=0.0):
+        calls.append(timestamp)
         time.sleep(0.1)  # a 10 frames/s landmark stage against a 30 frames/s source
         return real_call(self, image, timestamp)
 
     monkeypatch.setattr(tracker_mod.FaceTracker, "__call__", slow)
     frames = [Frame(f, i / 30, i) for i, f in enumerate(clip.frames[:60])]
     src = FrameSource("live-test", 30.0, 60, False, iter(frames))
-    t0 = time.perf_counter()
     session = capture(src, None, live=True)
-    wall = time.perf_counter() - t0
     dropped = session.provenance["stats"]["dropped"]
     assert dropped > 20 and session.n_frames + dropped == 60
-    assert wall < 6.0  # real time (2 s of video), not 60 x 0.1 s of backlog
+    # the slow stage saw only the frames kept, not a backlog of all 60
+    assert len(calls) == session.n_frames < 40
 
 
 def test_live_mode_on_a_30fps_clip_drops_nothing(demo_clip):

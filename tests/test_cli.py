@@ -109,15 +109,23 @@ def test_a_poor_geometric_match_warns(caplog):
     (["--score-prior", "-2"], "--score-prior: expected >= 0"),
     (["--smoothing", "-0.1"], "--smoothing: expected >= 0 cm^2"),
     (["--lip-fit", "-1"], "--lip-fit: expected finite >= 0"),
+    (["--overdrive", "0.5"], "--overdrive: expected finite >= 1"),
 ])
-def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, capsys, args, flag):
-    import time
+def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, capsys, monkeypatch, args, flag):
+    import facemorph.landmarks.tracker as tracker_mod
 
-    start = time.perf_counter()
+    loaded = []
+    real_init = tracker_mod.FaceTracker.__init__
+
+    def recording_init(self, *a, **kw):
+        loaded.append(1)
+        real_init(self, *a, **kw)
+
+    monkeypatch.setattr(tracker_mod.FaceTracker, "__init__", recording_init)
     assert main(["capture", "sample:astronaut", "-o", str(tmp_path / "x.npz"), *args]) == 2
     err = capsys.readouterr().err
     assert flag in err and len(err.strip().splitlines()) == 1, err
-    assert not (tmp_path / "x.npz").exists() and time.perf_counter() - start < 60
+    assert not (tmp_path / "x.npz").exists() and not loaded  # refused before the networks load
 
 
 @pytest.mark.parametrize("verb", ["capture", "batch"])
@@ -125,33 +133,52 @@ def test_the_generation_flags_reach_the_capture_generator(verb):
     from facemorph.cli import _capture_settings, build_parser
 
     args = build_parser().parse_args([verb, "clip.mp4", "-o", "out", "--source", "delta", "--smoothing", "0.25",
-                                      "--lip-fit", "2"])
+                                      "--lip-fit", "2", "--overdrive", "1.5"])
     generation = _capture_settings(args).generation()
     assert generation.source == "delta" and generation.smoothing == pytest.approx(0.25)
-    assert generation.lip_fit == pytest.approx(2.0)
+    assert generation.lip_fit == pytest.approx(2.0) and generation.overdrive == pytest.approx(1.5)
 
 
-def test_fit_with_a_model_takes_the_lip_fit_weight(tmp_path, capsys):
+def _fit_with_flag(tmp_path, capsys, model, frames, flag: str, values: tuple[str, ...], bad: str, message: str):
+    """``facemorph fit MODEL SEQ --flag value`` for each value: the weights, each checked against
+    fit_sequence with that setting; then a bad value, refused by its flag in one line."""
     from facemorph.blendshapes import fit_sequence
     from facemorph.files import load_npz
 
+    model_path = model.save(tmp_path / "m.npz")
+    seq = tmp_path / "seq.npz"
+    np.savez(seq, frames=frames, faces=model.faces, neutral=model.neutral)
+    got = {}
+    for value in values:
+        out = tmp_path / f"w{value}.npz"
+        assert main(["fit", str(model_path), str(seq), "-o", str(out), flag, value]) == 0
+        got[value] = load_npz(out)["weights"]
+        want = fit_sequence(model, frames, **{flag[2:].replace("-", "_"): float(value)}).weights
+        assert np.allclose(got[value], want, atol=1e-6)
+    assert main(["fit", str(model_path), str(seq), "-o", str(tmp_path / "bad.npz"), flag, bad]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    return got
+
+
+def test_fit_with_a_model_takes_the_lip_fit_weight(tmp_path, capsys):
     model = _session().model
     rng = np.random.default_rng(3)
     frames = model.evaluate(rng.uniform(0, 1, (12, model.n_shapes))) + rng.normal(0, 0.02, (12, 468, 3))
     frames[::2] = model.neutral + rng.normal(0, 0.02, (6, 468, 3))  # lips closed in every other frame
-    model_path = model.save(tmp_path / "m.npz")
-    seq = tmp_path / "seq.npz"
-    np.savez(seq, frames=frames, faces=model.faces, neutral=model.neutral)
-    for weight in ("0", "4"):
-        out = tmp_path / f"w{weight}.npz"
-        assert main(["fit", str(model_path), str(seq), "-o", str(out), "--lip-fit", weight]) == 0
-        want = fit_sequence(model, frames, lip_fit=float(weight)).weights
-        assert np.allclose(load_npz(out)["weights"], want, atol=1e-6)
-    assert not np.allclose(load_npz(tmp_path / "w0.npz")["weights"], load_npz(tmp_path / "w4.npz")["weights"],
-                           atol=1e-6)  # the term changed the closed frames' fit
-    assert main(["fit", str(model_path), str(seq), "-o", str(tmp_path / "bad.npz"), "--lip-fit", "nan"]) == 2
-    err = capsys.readouterr().err
-    assert "--lip-fit: expected finite >= 0" in err and len(err.strip().splitlines()) == 1, err
+    got = _fit_with_flag(tmp_path, capsys, model, frames, "--lip-fit", ("0", "4"), "nan",
+                         "--lip-fit: expected finite >= 0")
+    assert not np.allclose(got["0"], got["4"], atol=1e-6)  # the term changed the closed frames' fit
+
+
+def test_fit_with_a_model_takes_the_overdrive(tmp_path, capsys):
+    model = _session().model
+    rng = np.random.default_rng(4)
+    frames = model.evaluate(rng.uniform(0, 2.5, (8, model.n_shapes)))  # a take stronger than the model's
+    got = _fit_with_flag(tmp_path, capsys, model, frames, "--overdrive", ("1", "3"), "inf",
+                         "--overdrive: expected finite >= 1")
+    assert got["1"].max() <= 1 + 1e-6 and got["3"].max() <= 3 + 1e-6
+    assert got["3"].max() > 1.5  # past the learning take's extreme
 
 
 def test_fit_takes_only_the_flags_it_uses(tmp_path, capsys):

@@ -77,6 +77,41 @@ def test_glb_validates_and_round_trips(tmp_path):
     assert np.allclose(Rotation.from_quat(back["rotation"][ok]).as_matrix(), s.pose[ok, :3, :3], atol=1e-5)
 
 
+def test_overdriven_weights_reach_the_glb_and_csv_and_clamp_in_the_arkit_stream(tmp_path):
+    from dataclasses import replace
+
+    from facemorph.export.livelink import HEADER, write_livelink_csv
+
+    s = _session()
+    weights = s.weights.copy()
+    weights[:, 0] *= 2.5  # a take that goes past the learning take's extreme (the fit's overdrive)
+    with pytest.raises(ValueError, match=r"weights: expected values in \[0, 1\]"):
+        replace(s, weights=weights)  # a session without an overdrive stays in the box
+    over = replace(s, weights=weights, settings={"overdrive": 3.0})
+    with pytest.raises(ValueError, match=r"weights: expected values in \[0, 3\]"):
+        replace(over, weights=weights * 2)
+    path = write_glb(tmp_path / "over.glb", over.model, over.weights, over.timestamps, over.pose)
+    report = validate(path)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    back = read_glb(path)["weights"]
+    ok = over.found
+    assert back.max() > 1.5 and np.allclose(back[ok], weights[ok], atol=1e-6)
+    rows = list(csv.reader(write_csv(tmp_path / "over.csv", over).open()))
+    assert max(float(r[2]) for r in rows[1:]) == pytest.approx(float(np.nanmax(weights[:, 0])), abs=1e-5)
+    # the ARKit channels are in [0, 1]: Live Link clamps
+    names = ["jawOpen", "eyeBlink_L", "eyeBlink_R", "browInnerUp_L", "browInnerUp_R", "mouthSmile_L",
+             "mouthSmile_R", "mouthFunnel", "mouthPucker", "cheekPuff_L", "cheekPuff_R", "noseSneer_L"]
+    k = len(names)
+    named = np.tile(np.linspace(0.05, 0.6, k, dtype=np.float32), (s.n_frames, 1))
+    named[:, 0] = 2.5
+    named[~s.found] = np.nan
+    rig = replace(over, model=replace(s.model, deltas=np.zeros((k, 468, 3)), names=names,
+                                      shape_group=np.zeros(k, np.int64)), weights=named)
+    live = list(csv.reader(write_livelink_csv(tmp_path / "ll.csv", rig, fps=30).open()))
+    jaw = [float(r[HEADER.index("JawOpen")]) for r in live[1:]]
+    assert max(jaw) == pytest.approx(1.0) and min(jaw) >= 0
+
+
 def test_a_glb_over_the_formats_4_gib_is_refused_and_nothing_is_written(tmp_path, monkeypatch):
     from facemorph.export import gltf
 

@@ -185,6 +185,10 @@ def test_assert_weights_valid():
         assert_weights_valid(np.array([[0.1, 1.5]]))
     with pytest.raises(AssertionError, match="3 columns, expected 2"):
         assert_weights_valid(np.zeros((2, 3)), 2)
+    # a finished model's overdrive: per-shape upper bounds
+    assert_weights_valid(np.array([[2.5, 1.0]]), upper=np.array([3.0, 1.0]))
+    with pytest.raises(AssertionError, match=r"outside \[0, upper\]: \[0, 1\] = 1.2"):
+        assert_weights_valid(np.array([[2.5, 1.2]]), upper=np.array([3.0, 1.0]))
 
 
 def _run_example_suite(tmp_path: Path, env: dict[str, str], *args: str) -> subprocess.CompletedProcess:

@@ -1,7 +1,7 @@
 """Block principal pivoting for box-constrained QPs, compiled with numba.
 
-Solves ``min 1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi`` exactly, for H symmetric positive
-definite (Judice and Pires 1994; the algorithm of :func:`facemorph.blendshapes.solver.solve_box_qp`):
+Solves ``min 1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi`` exactly (``hi`` per variable), for H
+symmetric positive definite (Judice and Pires 1994; the algorithm of :func:`facemorph.blendshapes.solver.solve_box_qp`):
 each variable is free, at ``lo`` or at ``hi``; the free system is solved by Cholesky, then every
 infeasible variable (a free one out of the box, a bound one whose multiplier has the wrong sign) moves
 to the other side; when that stops reducing the number of infeasibilities, Murty's single-pivot rule
@@ -61,9 +61,9 @@ def _cholesky_solve(h, idx, nf, rhs, chol, out, reuse):  # pragma: no cover - co
 
 @numba.njit(cache=True, nogil=True)
 def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: no cover - compiled
-    """One box QP. ``state`` (k,) int8 in/out: the warm start and the final pattern (0 free, -1 at
-    lo, +1 at hi). ``x`` (k,) out. ``work`` (4, k) float64, ``iwork`` (k,) int64 and ``chol`` (k, k)
-    float64 scratch;
+    """One box QP, ``lo`` a scalar and ``hi`` (k,) per variable. ``state`` (k,) int8 in/out: the warm
+    start and the final pattern (0 free, -1 at lo, +1 at hi). ``x`` (k,) out. ``work`` (4, k)
+    float64, ``iwork`` (k,) int64 and ``chol`` (k, k) float64 scratch;
     ``last_free`` (k + 1,) int64 in/out: the free set whose factor ``chol`` holds ([0] = its size,
     -1 when none). Returns the rounds taken, or -1 when a free system was not positive definite."""
     k = c.shape[0]
@@ -93,7 +93,7 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
             elif state[i] < 0:
                 x[i] = lo
             else:
-                x[i] = hi
+                x[i] = hi[i]
         if nf:
             for a in range(nf):
                 i = idx[a]
@@ -123,7 +123,7 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
                 s += h[i, j] * x[j]
             g[i] = s
             if state[i] == 0:
-                b = x[i] < lo - tol or x[i] > hi + tol
+                b = x[i] < lo - tol or x[i] > hi[i] + tol
             elif state[i] < 0:
                 b = s < -tol
             else:
@@ -147,7 +147,7 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
             else:
                 state[i] = 0
     for i in range(k):
-        x[i] = min(max(x[i], lo), hi)
+        x[i] = min(max(x[i], lo), hi[i])
     return rounds
 
 
@@ -170,13 +170,14 @@ class BoxQP:
 
     ``solve(c, x0)`` gives the exact minimiser for one right-hand side, warm-started from the bound
     pattern of ``x0`` (default: the previous call's); ``solve_many(cs)`` solves (T, k) right-hand sides,
-    each warm-started from the one before.
+    each warm-started from the one before. ``lo`` is a scalar, ``hi`` a scalar or (k,) per variable.
     """
 
-    def __init__(self, h: NDArray[np.float64], lo: float = 0.0, hi: float = 1.0) -> None:
+    def __init__(self, h: NDArray[np.float64], lo: float = 0.0, hi: float | NDArray[np.floating] = 1.0) -> None:
         self.h = np.ascontiguousarray(h, np.float64)
         k = len(self.h)
-        self.lo, self.hi = float(lo), float(hi)
+        self.lo = float(lo)
+        self.hi = np.ascontiguousarray(np.broadcast_to(np.asarray(hi, np.float64), (k,)))  # (k,) per variable
         self.state = np.zeros(k, np.int8)
         self._work = np.zeros((4, k))
         self._iwork = np.zeros(k, np.int64)

@@ -32,6 +32,7 @@ from .model import BlendshapeModel
 from .neutral import estimate_neutral
 from .regularise import DEFAULT_LAMBDA_CM2, LIP_FIT_WEIGHT, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
 from .solver import BoundedSolver, FitResult
+from .template import rig_group
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,13 @@ HOLD_REL = 1e6
 #: A named shape driven by a measurement (the eyeLook shapes, from the gaze) is pulled to its target
 #: this hard, relative to the shape's own Gram diagonal: the fit then takes the measurement as is.
 DRIVEN_REL = 1e3
+#: How far past weight 1 a finished model's generated shapes may go when it fits frames (its
+#: overdrive, :meth:`AutoGenerator.output_solver`): weight 1 is the strongest the learning take
+#: showed, and a later take may go further. Named shapes stay in [0, 1]. Measured with
+#: benchmarks/blendshapes.py (held-out x PCA bound at 1 / 1.5 / 2 / 3 / 5): d3 2.29 / 1.61 / 1.31 /
+#: 1.19 / 1.19, d9 1.98 / 1.81 / 1.70 / 1.59 / 1.59, W040 1.20 / 1.13 / 1.13 / 1.13 / 1.13; the
+#: synthetic sets 0.97 -> 0.96 and 0.995 at every value.
+OVERDRIVE = 3.0
 #: Time constant of the usage average, in frames (~10 s at 30 fps).
 USAGE_FRAMES = 300.0
 
@@ -98,6 +106,8 @@ class GenerationSettings:
     #: weight of the closed-lip gap in the finished model's fit (:meth:`AutoGenerator.output_solver`;
     #: :class:`.solver.BoundedSolver`'s ``lip_weight``; 0: off)
     lip_fit: float = LIP_FIT_WEIGHT
+    #: upper bound of the generated shapes' weights in the finished model's fit (OVERDRIVE; 1: none)
+    overdrive: float = OVERDRIVE
     novelty: float = 0.3
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
@@ -128,6 +138,8 @@ class GenerationSettings:
             raise ValueError(f"smoothing: expected >= 0 cm^2 (0: off), got {self.smoothing}")
         if not (np.isfinite(self.lip_fit) and self.lip_fit >= 0):
             raise ValueError(f"lip_fit: expected finite >= 0 (0: off), got {self.lip_fit}")
+        if not (np.isfinite(self.overdrive) and self.overdrive >= 1):
+            raise ValueError(f"overdrive: expected finite >= 1 (1: weights stay in [0, 1]), got {self.overdrive}")
         if not 0 <= self.novelty < 1:
             raise ValueError(f"novelty: expected in [0, 1), got {self.novelty}")
         if self.refine_every < 0 or self.buffer_frames < 1:
@@ -142,9 +154,11 @@ class GenerationSettings:
 class SequenceFit:
     """Per-frame results of a fitted sequence (T frames, k shapes at the end).
 
-    ``weights`` (T, k) float32 in [0, 1] (a shape added later has weight 0 before it existed);
+    ``weights`` (T, k) float32 in [0, 1], generated shapes to ``overdrive`` in a finished model's fit
+    (a shape added later has weight 0 before it existed);
     ``valid`` (T,) bool: frames that were fitted (NaN frames are gaps, with NaN weights and errors);
-    ``rms_mm``, ``max_mm``, ``sse_cm2`` (T,); ``group_rms_mm`` (T, g); ``added_at`` frame indices.
+    ``rms_mm``, ``max_mm``, ``sse_cm2`` (T,); ``group_rms_mm`` (T, g); ``added_at`` frame indices;
+    ``upper`` (k,) the weights' upper bounds in the fit (for ``facemorph.testing.assert_weights_valid``).
     """
 
     weights: NDArray[np.float32]
@@ -154,6 +168,7 @@ class SequenceFit:
     sse_cm2: NDArray[np.float64]
     group_rms_mm: NDArray[np.float64]
     added_at: list[int] = field(default_factory=list)
+    upper: NDArray[np.float64] | None = None
 
     def summary(self) -> dict:
         ok = self.valid & np.isfinite(self.rms_mm)
@@ -218,8 +233,10 @@ class AutoGenerator:
 
     # --- shapes -----------------------------------------------------------------------------------
 
-    def _make_solver(self, model: BlendshapeModel, vertex_weights, lip_weight: float = 0.0) -> BoundedSolver:
-        """A solver for ``model`` with the named shapes' pulls toward their targets."""
+    def _make_solver(self, model: BlendshapeModel, vertex_weights, lip_weight: float = 0.0,
+                     overdrive: float = 1.0) -> BoundedSolver:
+        """A solver for ``model`` with the named shapes' pulls toward their targets; generated shapes'
+        weights bounded by ``overdrive``, named ones (pulled, driven, or the ARKit rig's) by 1."""
         eff = model.effective_deltas().reshape(model.n_shapes, 3 * model.n_vertices)
         diag = np.einsum("ij,ij->i", eff, eff)
         ridge = np.zeros(model.n_shapes)
@@ -228,16 +245,19 @@ class AutoGenerator:
                 ridge[j] = DRIVEN_REL * diag[j]
             elif name in self.prior:
                 ridge[j] = self.settings.score_prior * diag[j]
+        named = np.array([n in self.driven or n in self.prior for n in model.names], bool)
+        named |= model.shape_group == rig_group(model) if rig_group(model) is not None else False
         return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge,
-                             lip_weight=lip_weight)
+                             lip_weight=lip_weight, upper=np.where(named, 1.0, overdrive))
 
     def output_solver(self) -> BoundedSolver:
         """The fit a finished model gives the frames (the take's final refit, :func:`fit_sequence`):
-        the generation's, plus the closed-lip gap term (``settings.lip_fit``). Growth and refinement
-        fit without it: on closed lips it trades some of the face's error for the gap, and shapes
-        grown from that trade came out worse (benchmarks/blendshapes.py: W040 5 -> 7 shapes, 1.20x
-        -> 1.24x the PCA bound)."""
-        return self._make_solver(self.model, self.solver.mass, self.settings.lip_fit)
+        the generation's, plus the closed-lip gap term (``settings.lip_fit``) and the generated
+        shapes' overdrive (``settings.overdrive``). Growth and refinement fit without them: on closed
+        lips the lip term trades some of the face's error for the gap, and shapes grown from that
+        trade came out worse (benchmarks/blendshapes.py: W040 5 -> 7 shapes, 1.20x -> 1.24x the PCA
+        bound); in [0, 1] a shape's weight 1 stays the strongest the learning take showed."""
+        return self._make_solver(self.model, self.solver.mass, self.settings.lip_fit, self.settings.overdrive)
 
     def named(self) -> NDArray[np.bool_]:
         """(k,) which shapes are named (template) shapes."""
@@ -615,6 +635,7 @@ class AutoGenerator:
         if self.model.names != names:  # pruned: the online weights of the shapes kept, in their order
             col = [names.index(n) for n in self.model.names]
             fit.weights = fit.weights[:, col]
+            fit.upper = None if fit.upper is None else fit.upper[col]
         return fit
 
 
@@ -639,7 +660,7 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
         if r is not None:
             w[i, :] = 0.0
             w[i, : len(r)] = r[:k]
-    return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at))
+    return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at), gen.solver.upper.copy())
 
 
 def initial_model(neutral: NDArray[np.float64], faces: NDArray[np.int64], groups: str = "three") -> BlendshapeModel:
@@ -677,13 +698,13 @@ def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDAr
 
 
 def fit_sequence(model: BlendshapeModel, frames: NDArray[np.float64], l2: float = 1e-4, lt: float = 0.0,
-                 lip_fit: float = LIP_FIT_WEIGHT) -> SequenceFit:
-    """Fit (T, n, 3) frames with the model frozen (``lip_fit``: the closed-lip gap term's weight,
-    :class:`GenerationSettings`)."""
+                 lip_fit: float = LIP_FIT_WEIGHT, overdrive: float = OVERDRIVE) -> SequenceFit:
+    """Fit (T, n, 3) frames with the model frozen (``lip_fit``: the closed-lip gap term's weight;
+    ``overdrive``: the generated shapes' upper bound; :class:`GenerationSettings`)."""
     frames = np.asarray(frames, np.float64)
     if frames.ndim != 3 or frames.shape[1:] != (model.n_vertices, 3):
         raise ValueError(f"frames: expected (T, {model.n_vertices}, 3) to match the model, got {frames.shape}")
-    gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0, lip_fit=lip_fit))
+    gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0, lip_fit=lip_fit, overdrive=overdrive))
     gen.generate = False
     gen.solver = gen.output_solver()
     return _collect(gen, frames, grow=False)

@@ -2,7 +2,8 @@
 
 Arrays (the library's contract): neutral ``(n, 3) float64`` cm; deltas ``(k, n, 3) float64`` cm;
 faces ``(m, 3) int64``; group_weights ``(g, n) float64`` in [0, 1]; shape_group ``(k,) int64``;
-names ``k`` strings; group_names ``g`` strings. Weights ``a`` are in [0, 1].
+names ``k`` strings; group_names ``g`` strings. Weights ``a`` are in [0, 1]; a finished model's fit lets
+generated shapes go past 1, to its overdrive (:class:`facemorph.blendshapes.GenerationSettings`).
 """
 
 from __future__ import annotations

@@ -32,8 +32,10 @@ DEFAULT_LAMBDA_CM2 = 0.1
 LIP_CONTACT_CM = 0.1
 #: On frames with closed lips, the fit weighs each inner-lip pair's gap vector this much against one
 #: vertex's position (:class:`.solver.BoundedSolver`): benchmarks/blendshapes.py, held-out lip-gap
-#: error with 1 against 0 (d9 0.55 -> 0.47 mm) at the same RMS; from 3 the synthetic sets' RMS rises.
-LIP_FIT_WEIGHT = 1.0
+#: error in [0, 1] with 1 against 0: d9 0.55 -> 0.47 mm at the same RMS. With the overdrive
+#: (generation.OVERDRIVE = 3) d9's closed lips part more: 0.55 mm at 1, 0.49 at 1.5, 0.45 at 2 (where
+#: ict-sparse reaches 1.000x the PCA bound); from 3 the synthetic sets' RMS rises.
+LIP_FIT_WEIGHT = 1.5
 #: Up to this many vertices the smoothing is one precomputed dense operator (M + lam K)^-1 M, in
 #: float32 (the 468 face: 0.9 MB, ~32 us a delta); above it, a sparse LU solve.
 DENSE_MAX_VERTICES = 2000

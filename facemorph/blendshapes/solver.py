@@ -49,7 +49,7 @@ class FitResult:
 
     Attributes
     ----------
-    weights : (k,) float64 in [0, 1]
+    weights : (k,) float64 in [0, upper] (the solver's bounds)
     rms_mm : float
         Root mean square vertex error, mm.
     max_mm : float
@@ -117,9 +117,11 @@ class FactorCache:
         return dpotrs(c, rhs, lower=1)[0]
 
 
-def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0, hi: float = 1.0,
-                 x0: NDArray[np.float64] | None = None, factors: FactorCache | None = None) -> NDArray[np.float64]:
-    """Exact minimiser of ``1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi``, H symmetric positive definite.
+def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0,
+                 hi: float | NDArray[np.floating] = 1.0, x0: NDArray[np.float64] | None = None,
+                 factors: FactorCache | None = None) -> NDArray[np.float64]:
+    """Exact minimiser of ``1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi``, H symmetric positive definite
+    (``lo`` a scalar, ``hi`` a scalar or (k,) per variable).
 
     Block principal pivoting (Judice and Pires 1994) on the KKT conditions: each variable is free, at
     ``lo`` or at ``hi``; solve the free system, then move *every* infeasible variable (a free one out
@@ -134,6 +136,7 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0
         return np.zeros(0)
     if factors is None:
         factors = FactorCache(h)
+    hi = np.broadcast_to(np.asarray(hi, np.float64), (k,))
     if x0 is None:
         state = np.zeros(k, np.int8)  # 0 free, -1 at lo, +1 at hi
     else:
@@ -147,7 +150,7 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0
         at_lo, at_hi = state < 0, state > 0
         x[:] = 0.0
         x[at_lo] = lo
-        x[at_hi] = hi
+        x[at_hi] = hi[at_hi]
         if free.any():
             # bound variables' pull on the free ones: one matvec with the free entries at zero
             x[free] = factors.solve(free, c[free] - h[free] @ x)
@@ -190,11 +193,15 @@ class BoundedSolver:
     lip_weight
         ``lw``: weight of the closed-lip gap term, relative to one vertex's (0: off, the plain
         least-squares fit). Only the 468-vertex face has the lip pairs; other models ignore it.
+    upper
+        The weights' upper bounds: a scalar or (k,) per shape, each >= 1 (default 1: the box [0, 1]).
+        Above 1 a shape may go past its extreme (a finished model's overdrive,
+        :class:`facemorph.blendshapes.GenerationSettings`). Shapes added later get 1.
     """
 
     def __init__(self, model: BlendshapeModel, vertex_weights: ArrayLike | None = None,
                  l2: float = 0.0, lt: float = 0.0, shape_ridge: ArrayLike | None = None,
-                 lip_weight: float = 0.0) -> None:
+                 lip_weight: float = 0.0, upper: ArrayLike | float = 1.0) -> None:
         n = model.n_vertices
         m = np.ones(n) if vertex_weights is None else as_array("vertex_weights", vertex_weights, np.float64)
         if m.shape != (n,) or np.any(m < 0) or not np.any(m > 0):
@@ -206,6 +213,12 @@ class BoundedSolver:
             raise ValueError(f"shape_ridge: expected ({model.n_shapes},) finite >= 0, got shape {r.shape}")
         if not (np.isfinite(lip_weight) and lip_weight >= 0):
             raise ValueError(f"lip_weight: expected finite >= 0 (0: off), got {lip_weight}")
+        u = as_array("upper", upper, np.float64)
+        u = np.full(model.n_shapes, float(u.reshape(-1)[0])) if np.ndim(upper) == 0 else u.copy()
+        if u.shape != (model.n_shapes,) or not np.all(np.isfinite(u) & (u >= 1.0)):
+            raise ValueError(f"upper: expected a number or ({model.n_shapes},) values, finite and >= 1, got "
+                             f"shape {u.shape}, values {np.unique(u)[:4].tolist()}")
+        self.upper = u
         self.shape_ridge = r
         self.lip_weight = float(lip_weight)
         # the facing inner-lip pairs (upper, lower) and the gap at which a pair counts as closed
@@ -226,7 +239,7 @@ class BoundedSolver:
         self._gram = self._am @ eff.T
         self._d = self._lip_rows(eff)  # (k, 3p): each shape's change of the pairs' gap vectors
         self._h = self._make_hessian()
-        self._qp = BoxQP(self._h)
+        self._qp = BoxQP(self._h, hi=self.upper)
         self._qp_lip = self._make_lip_qp()
         self._qp_geometric: dict[bool, BoxQP] = {}  # without the per-shape pulls (fit_geometric), by lip term
         self.prev = np.zeros(model.n_shapes)
@@ -237,7 +250,7 @@ class BoundedSolver:
         return (d[:, self._lips[:, 0]] - d[:, self._lips[:, 1]]).reshape(len(deltas), 3 * len(self._lips))
 
     def _make_lip_qp(self) -> BoxQP | None:
-        return BoxQP(self._h + self.lip_weight * (self._d @ self._d.T)) if len(self._lips) else None
+        return BoxQP(self._h + self.lip_weight * (self._d @ self._d.T), hi=self.upper) if len(self._lips) else None
 
     def _lip_terms(self, frames: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
         """For (T, 3n) frames: which have closed lips (T,), and the lip term's part of c (T, k)
@@ -281,10 +294,11 @@ class BoundedSolver:
         self._am = np.concatenate([self._am, new_m])
         self._gram = gram
         self.shape_ridge = np.concatenate([self.shape_ridge, np.zeros(len(new))])
+        self.upper = np.concatenate([self.upper, np.ones(len(new))])
         self._d = np.concatenate([self._d, self._lip_rows(new)])
         self._h = self._make_hessian()
         prev = self._prev
-        self._qp = BoxQP(self._h)
+        self._qp = BoxQP(self._h, hi=self.upper)
         self._qp_lip = self._make_lip_qp()
         self._qp_geometric = {}
         self.prev = np.concatenate([prev, np.zeros(len(new))])
@@ -400,7 +414,7 @@ class BoundedSolver:
         qp = self._qp_geometric.get(closed)
         if qp is None:
             base = self._qp_lip if closed else self._qp
-            qp = self._qp_geometric[closed] = BoxQP(base.h - np.diag(self.shape_ridge))
+            qp = self._qp_geometric[closed] = BoxQP(base.h - np.diag(self.shape_ridge), hi=self.upper)
         a = qp.solve(c)
         return self.report(f, a, (self._neutral + a @ self._a).reshape(-1, 3))
 

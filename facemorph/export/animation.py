@@ -1,4 +1,4 @@
-"""Per-frame animation tracks ready for export: gaps filled, weights in [0, 1], pose split."""
+"""Per-frame animation tracks ready for export: gaps filled, weights >= 0, pose split."""
 
 from __future__ import annotations
 
@@ -41,8 +41,10 @@ def continuous_quaternions(quat: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def weight_track(weights: NDArray[np.floating]) -> NDArray[np.float64]:
-    """(T, k) weights with gaps held and values clamped to [0, 1]."""
-    return np.clip(hold_gaps(weights), 0.0, 1.0)
+    """(T, k) weights with gaps held and negatives clamped to 0. Not clamped at 1: a finished model's
+    generated shapes may go past their extreme (its overdrive, ``GenerationSettings.overdrive``), and
+    glTF and USD weights have no upper bound; ARKit-named streams (Live Link, VMC) clamp at 1."""
+    return np.maximum(hold_gaps(weights), 0.0)
 
 
 def gaze_quaternions(gaze: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -112,7 +114,7 @@ def resampled_session(session, fps: float):
     def track(values):
         return None if values is None else resample_track(t, values, new_t)
 
-    weights = np.clip(track(session.weights), 0.0, 1.0).astype(np.float32)
+    weights = np.maximum(track(session.weights), 0.0).astype(np.float32)  # NaN stays NaN
     weights[~found] = np.nan
     return replace(session, timestamps=new_t, found=found, weights=weights, pose=resample_pose(t, session.pose, new_t),
                    rms_mm=track(session.rms_mm), max_mm=track(session.max_mm), sse_cm2=track(session.sse_cm2),

@@ -15,7 +15,8 @@ GAZE_COLUMNS = ("gaze_left_yaw_rad", "gaze_left_pitch_rad", "gaze_right_yaw_rad"
 
 
 def write_csv(path: str | Path, session) -> Path:
-    """Columns: ``time_s``, ``face_found``, one per shape (weights in [0, 1], gaps held), then
+    """Columns: ``time_s``, ``face_found``, one per shape (weights >= 0, past 1 where the fit
+    overdrives; gaps held), then
     ``head_rx_deg, head_ry_deg, head_rz_deg`` (XYZ Euler, degrees) and ``head_tx_cm, head_ty_cm,
     head_tz_cm`` (face frame -> camera frame), and when the session has gaze ``gaze_left_yaw_rad,
     gaze_left_pitch_rad, gaze_right_yaw_rad, gaze_right_pitch_rad`` (facemorph.gaze; gaps held)."""

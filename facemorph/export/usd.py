@@ -3,7 +3,7 @@
 ``/Face`` is a SkelRoot holding ``Skeleton`` (one joint, ``head``, animated with the head pose),
 ``Mesh`` (the neutral, cm -> metres via ``metersPerUnit = 0.01``, Y up) bound to it, one
 ``UsdSkel.BlendShape`` per shape (offsets = the effective deltas), and ``Anim``, a SkelAnimation
-with time-sampled ``blendShapeWeights`` (gaps held, in [0, 1]) and the head's rotation and
+with time-sampled ``blendShapeWeights`` (gaps held, >= 0: past 1 where the fit overdrives) and the head's rotation and
 translation. Time codes are frames at ``timeCodesPerSecond`` = the session's rate. The mesh is bound
 to ``/Face/Looks/skin``, a UsdPreviewSurface with the same non-metallic skin as the GLB
 (facemorph.export.material); a texture is written beside the file as ``<name>_texture.png`` and read
