@@ -137,6 +137,12 @@ def prepare_target(vertices: ArrayLike, faces: ArrayLike) -> tuple[NDArray[np.fl
     return _prepare(vertices, faces)[:3]
 
 
+def _solve_mesh(ms) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """The mesh set's current mesh as arrays, and the connected piece of each vertex."""
+    vs, fs = _arrays(ms)
+    return vs, fs, pieces_of(len(vs), fs)
+
+
 def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None):
     """:func:`prepare_target`, and the connected piece of each solve-mesh vertex (n',); ``tree`` a
     KD-tree of the vertices if one is at hand."""
@@ -168,8 +174,7 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
         ms.meshing_remove_unreferenced_vertices()
         n2 = ms.current_mesh().vertex_number()
         # the solve mesh and its pieces while the count runs: a two-manifold target needs no repair
-        vs, fs = _arrays(ms)
-        label = pieces_of(len(vs), fs)
+        vs, fs, label = _solve_mesh(ms)
         found = measuring.result()
     del measured
     nm_edges, nm_vertices = int(found["non_two_manifold_edges"]), int(found["non_two_manifold_vertices"])
@@ -177,8 +182,7 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
         ms.meshing_repair_non_manifold_edges()
         ms.meshing_repair_non_manifold_vertices()
         ms.meshing_remove_unreferenced_vertices()
-        vs, fs = _arrays(ms)
-        label = pieces_of(len(vs), fs)
+        vs, fs, label = _solve_mesh(ms)
     # holes are counted on a two-manifold surface (pymeshlab gives -1 otherwise): after the repair then
     holes = found if found["number_holes"] >= 0 else ms.get_topological_measures()
     n = len(vs)
