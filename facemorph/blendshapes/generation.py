@@ -245,8 +245,10 @@ class AutoGenerator:
                 ridge[j] = DRIVEN_REL * diag[j]
             elif name in self.prior:
                 ridge[j] = self.settings.score_prior * diag[j]
+        rig = rig_group(model)
         named = np.array([n in self.driven or n in self.prior for n in model.names], bool)
-        named |= model.shape_group == rig_group(model) if rig_group(model) is not None else False
+        if rig is not None:
+            named |= model.shape_group == rig
         return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge,
                              lip_weight=lip_weight, upper=np.where(named, 1.0, overdrive))
 
