@@ -204,10 +204,13 @@ def test_live_mode_counts_drops_when_a_stage_is_slow(monkeypatch, demo_clip):
     assert len(calls) == session.n_frames < 40
 
 
-def test_live_mode_on_a_30fps_clip_drops_nothing(demo_clip):
-    path, _ = demo_clip
-    session = capture(path, None, live=True, max_frames=90)
-    assert session.provenance["stats"]["dropped"] == 0 and session.n_frames == 90
+def test_live_mode_drops_nothing_from_a_source_it_keeps_up_with(demo_clip):
+    # 10 frames/s: several times the time the stages take a frame here, so a hiccup of the machine
+    # (the test is about the pacing, not this machine's speed) cannot drop one
+    _, clip = demo_clip
+    frames = [Frame(f, i / 10, i) for i, f in enumerate(clip.frames[:30])]
+    session = capture(FrameSource("live-test", 10.0, 30, False, iter(frames)), None, live=True)
+    assert session.provenance["stats"]["dropped"] == 0 and session.n_frames == 30
 
 
 def test_demo_writes_its_outputs(tmp_path):
