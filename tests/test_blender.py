@@ -29,10 +29,17 @@ GLTF_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 pytestmark = pytest.mark.blender
 
 
-def test_blender_imports_shape_keys_animation_and_head(tmp_path):
+@pytest.mark.parametrize("overdrive", [False, True])
+def test_blender_imports_shape_keys_animation_and_head(tmp_path, overdrive):
     if not BLENDER_PY.exists():
         pytest.fail("Blender is not installed: run `make setup` (it makes .venv-blender with bpy)")
     s = _session()
+    if overdrive:  # a finished model's fit past weight 1: Blender's shape keys carry it, not clamp it
+        from dataclasses import replace
+
+        w = s.weights.copy()
+        w[:, 0] *= 2.5
+        s = replace(s, weights=w, settings={"overdrive": 3.0})
     path = write_glb(tmp_path / "take.glb", s.model, s.weights, s.timestamps, s.pose)
     frames = [0, 7, 11, 23, 39]  # 11 is inside the no-face gap: held
     out = subprocess.run([str(BLENDER_PY), str(ROOT / "tools" / "blender_check.py"), str(path), "30",
@@ -43,6 +50,7 @@ def test_blender_imports_shape_keys_animation_and_head(tmp_path):
     assert got["names"] == s.model.names and got["meshes"] == 1
     weights = weight_track(s.weights)
     quat, _ = pose_tracks(s.pose)
+    assert not overdrive or max(v[0] for v in got["values"]) > 1.2
     for f, values, rot in zip(frames, got["values"], got["rotations"], strict=True):
         assert np.allclose(values, weights[f], atol=VALUE_TOL), f
         want = GLTF_TO_BLENDER @ Rotation.from_quat(quat[f]).as_matrix() @ GLTF_TO_BLENDER.T

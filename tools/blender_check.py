@@ -4,6 +4,12 @@ Runs inside the Blender venv (bpy from PyPI): python tools/blender_check.py FILE
 Reports the shape-key names (without "Basis"), each key's value at the given scene frames, and the
 head empty's world rotation matrix (Blender axes: Z up) at those frames, the mesh's UV layers and
 the images the file brought (width, height).
+
+Blender 5.0's glTF importer widens a shape key's slider range only to the animation's first value
+(io_scene_gltf2/blender/imp/animation_weight.py takes the min and max of ``coords[1:2]``), and a
+key's value is clamped to its slider range: weights past 1 (a finished model's overdrive) would be
+cut there. The check reports the imported ``slider_max`` of each key, then widens the sliders, as a
+user does, before sampling the values the file's animation holds.
 """
 
 import json
@@ -25,6 +31,9 @@ def main() -> int:
     mesh = meshes[0]
     keys = mesh.data.shape_keys.key_blocks if mesh.data.shape_keys else []
     names = [k.name for k in keys][1:]
+    slider_max = [keys[n].slider_max for n in names]
+    for n in names:
+        keys[n].slider_max = 10.0  # Blender's own limit
     values, rotations = [], []
     for f in frames:
         scene.frame_set(f)
@@ -32,6 +41,7 @@ def main() -> int:
         m = head.matrix_world.to_3x3() if head is not None else None
         rotations.append([list(row) for row in m] if m is not None else None)
     print("FACEMORPH_JSON " + json.dumps({"names": names, "values": values, "rotations": rotations,
+                                          "slider_max": slider_max,
                                           "meshes": len(meshes), "head": head.name if head else None,
                                           "uv_layers": len(mesh.data.uv_layers),
                                           "images": [list(img.size) for img in bpy.data.images],
