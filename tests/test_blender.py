@@ -42,15 +42,19 @@ def test_blender_imports_shape_keys_animation_and_head(tmp_path, overdrive):
         s = replace(s, weights=w, settings={"overdrive": 3.0})
     path = write_glb(tmp_path / "take.glb", s.model, s.weights, s.timestamps, s.pose)
     frames = [0, 7, 11, 23, 39]  # 11 is inside the no-face gap: held
+    # an overdriven take is read with facemorph's add-on enabled: its import hook widens the sliders
+    addon = ["--addon", str(ROOT / "apps" / "blender_addon")] if overdrive else []
     out = subprocess.run([str(BLENDER_PY), str(ROOT / "tools" / "blender_check.py"), str(path), "30",
-                          *map(str, frames)], capture_output=True, text=True, timeout=600)
+                          *map(str, frames), *addon], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     line = next(x for x in out.stdout.splitlines() if x.startswith("FACEMORPH_JSON "))
     got = json.loads(line.split(" ", 1)[1])
     assert got["names"] == s.model.names and got["meshes"] == 1
     weights = weight_track(s.weights)
     quat, _ = pose_tracks(s.pose)
-    assert not overdrive or max(v[0] for v in got["values"]) > 1.2
+    if overdrive:  # the hook widened each slider to its animated values, and nothing was clamped
+        assert max(v[0] for v in got["values"]) > 1.2
+        assert np.all(np.array(got["slider_max"]) >= np.nanmax(weights, axis=0) - VALUE_TOL)
     for f, values, rot in zip(frames, got["values"], got["rotations"], strict=True):
         assert np.allclose(values, weights[f], atol=VALUE_TOL), f
         want = GLTF_TO_BLENDER @ Rotation.from_quat(quat[f]).as_matrix() @ GLTF_TO_BLENDER.T
@@ -113,3 +117,18 @@ def test_blender_opens_a_transferred_rig_with_the_targets_texture(tmp_path):
     assert [96, 64] in got["images"]
     # Blender merges no vertices on import: the GLB's, split at the UV seam
     assert got["vertices"] == len(back["neutral"])
+
+
+def test_addon_weight_range_reads_linear_and_cubic_samplers():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "apps" / "blender_addon"))
+    import facemorph_vmc
+
+    # two targets, three keys, key-major as glTF stores them (the importer gives 1-tuples)
+    linear = [(0.2,), (0.0,), (2.5,), (0.4,), (1.1,), (0.9,)]
+    assert facemorph_vmc.weight_range(linear, 2, cubic=False) == [(0.2, 2.5), (0.0, 0.9)]
+    # CUBICSPLINE: each key is in-tangents, values, out-tangents; the tangents are not weights
+    cubic = [(9.0,), (9.0,), (0.5,), (1.5,), (-9.0,), (-9.0,), (9.0,), (9.0,), (2.0,), (0.1,), (-9.0,), (-9.0,)]
+    assert facemorph_vmc.weight_range(cubic, 2, cubic=True) == [(0.5, 2.0), (0.1, 1.5)]
+    assert facemorph_vmc.weight_range([], 2, cubic=False) == [(0.0, 0.0), (0.0, 0.0)]

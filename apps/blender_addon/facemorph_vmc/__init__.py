@@ -7,6 +7,11 @@ Blender; each received OSC bundle sets the shape keys named like facemorph's sha
 ``/VMC/Ext/Blend/Apply`` arrives.
 
 Self-contained: OSC is decoded here (Blender's Python has no python-osc).
+
+Enabled, it also mends Blender's glTF import of a facemorph GLB (:class:`glTF2ImportUserExtension`,
+a hook of Blender's own importer): a take fitted with the overdrive has correctives past weight 1,
+and the importer (Blender 5.0) widens a shape key's slider range only to the animation's first value,
+clamping the rest; the hook widens each key's range to all its animated values.
 """
 
 from __future__ import annotations
@@ -17,10 +22,10 @@ import struct
 bl_info = {
     "name": "facemorph VMC receiver",
     "author": "facemorph developers",
-    "version": (0, 1, 0),
+    "version": (0, 2, 0),
     "blender": (4, 0, 0),
     "location": "View3D > Sidebar > facemorph",
-    "description": "Drive shape keys live from facemorph's VMC/OSC stream",
+    "description": "Drive shape keys live from facemorph's VMC/OSC stream; keep overdriven weights on glTF import",
     "category": "Animation",
 }
 
@@ -106,6 +111,45 @@ def apply_values(obj, values: dict[str, float]) -> int:
             key.value = min(max(value, 0.0), 1.0)
             n += 1
     return n
+
+
+def weight_range(values, n_targets: int, cubic: bool) -> list[tuple[float, float]]:
+    """Per morph target, the (min, max) of a glTF weights sampler's output ``values`` (one float per
+    target per key, key-major; CUBICSPLINE keys hold in-tangents, values, out-tangents)."""
+    flat = [float(v[0]) if isinstance(v, (tuple, list)) else float(v) for v in values]
+    stride = 3 * n_targets if cubic else n_targets
+    offset = n_targets if cubic else 0
+    keys = range(len(flat) // stride) if stride else range(0)
+    out = []
+    for t in range(n_targets):
+        col = [flat[k * stride + offset + t] for k in keys]
+        out.append((min(col), max(col)) if col else (0.0, 0.0))
+    return out
+
+
+class glTF2ImportUserExtension:
+    """Blender's glTF importer calls this for enabled add-ons: after a node's weights animation is
+    made, each shape key's slider range is widened to the animation's values (Blender clamps a key's
+    value to its range, and its importer widens it only to the first key's value)."""
+
+    def gather_import_animation_weight_after_hook(self, vnode, animation, gltf):
+        from io_scene_gltf2.io.imp.gltf2_io_binary import BinaryData
+
+        obj, node_idx = getattr(vnode, "blender_object", None), getattr(vnode, "mesh_node_idx", None)
+        if obj is None or node_idx is None or getattr(obj.data, "shape_keys", None) is None:
+            return
+        names = gltf.data.meshes[gltf.data.nodes[node_idx].mesh].shapekey_names
+        keys = obj.data.shape_keys.key_blocks
+        for channel in animation.channels:
+            if channel.target.node != node_idx or channel.target.path != "weights":
+                continue
+            sampler = animation.samplers[channel.sampler]
+            values = BinaryData.get_data_from_accessor(gltf, sampler.output)
+            cubic = sampler.interpolation == "CUBICSPLINE"
+            for name, (lo, hi) in zip(names, weight_range(values, len(names), cubic), strict=True):
+                if name is not None and name in keys:
+                    keys[name].slider_min = max(min(keys[name].slider_min, lo), -10.0)
+                    keys[name].slider_max = max(keys[name].slider_max, min(hi, 10.0))  # Blender's limit
 
 
 _state: dict = {}
