@@ -114,9 +114,9 @@ def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = N
     with np.errstate(invalid="ignore"):
         out = np.isfinite(w) & ((w < -tol) | (w > hi + tol))
     if out.any():
-        shown = "[0, 1]" if np.all(hi == 1.0) else "[0, upper]"
-        shown += ": " + ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in np.argwhere(out)[:5])
-        problems.append(f"outside {shown}")
+        box = "[0, 1]" if np.all(hi == 1.0) else "[0, upper]"
+        bad = ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in np.argwhere(out)[:5])
+        problems.append(f"outside {box}: {bad}")
     record(f"{name}.frames", len(w))
     if problems:
         raise AssertionError(f"{name} invalid: " + "; ".join(problems))

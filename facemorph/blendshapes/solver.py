@@ -214,7 +214,7 @@ class BoundedSolver:
         if not (np.isfinite(lip_weight) and lip_weight >= 0):
             raise ValueError(f"lip_weight: expected finite >= 0 (0: off), got {lip_weight}")
         u = as_array("upper", upper, np.float64)
-        u = np.full(model.n_shapes, float(u.reshape(-1)[0])) if np.ndim(upper) == 0 else u.copy()
+        u = np.full(model.n_shapes, u.item()) if np.ndim(upper) == 0 else u.copy()
         if u.shape != (model.n_shapes,) or not np.all(np.isfinite(u) & (u >= 1.0)):
             raise ValueError(f"upper: expected a number or ({model.n_shapes},) values, finite and >= 1, got "
                              f"shape {u.shape}, values {np.unique(u)[:4].tolist()}")

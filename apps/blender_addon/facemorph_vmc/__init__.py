@@ -117,14 +117,9 @@ def weight_range(values, n_targets: int, cubic: bool) -> list[tuple[float, float
     """Per morph target, the (min, max) of a glTF weights sampler's output ``values`` (one float per
     target per key, key-major; CUBICSPLINE keys hold in-tangents, values, out-tangents)."""
     flat = [float(v[0]) if isinstance(v, (tuple, list)) else float(v) for v in values]
-    stride = 3 * n_targets if cubic else n_targets
-    offset = n_targets if cubic else 0
-    keys = range(len(flat) // stride) if stride else range(0)
-    out = []
-    for t in range(n_targets):
-        col = [flat[k * stride + offset + t] for k in keys]
-        out.append((min(col), max(col)) if col else (0.0, 0.0))
-    return out
+    stride, offset = (3 * n_targets, n_targets) if cubic else (n_targets, 0)
+    cols = [flat[offset + t :: stride] for t in range(n_targets)]
+    return [(min(col), max(col)) if col else (0.0, 0.0) for col in cols]
 
 
 class glTF2ImportUserExtension:
