@@ -21,12 +21,13 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
 log = logging.getLogger("facemorph.studio")
 
-LEFT_W, RIGHT_W, STATUS_H = 330, 370, 26
+LEFT_W, RIGHT_W, STATUS_H = 330, 404, 26
 VIDEO_H, PLOT_H, BAR_W, BAR_H = 250, 210, 64, 300
 SCROLLBAR_EM = 1.6  # the right panel's right margin, in font heights
 #: blendshape rows made up front: the ARKit rig's 51 and the default cap of 60 correctives
@@ -41,6 +42,23 @@ SIDE_BY_SIDE_CM = 19.0
 CAMERA_FOV_DEG = 30.0
 #: Error-plot redraws per second (matplotlib is ~30 ms a draw).
 PLOT_HZ = 4.0
+
+
+class _Row(NamedTuple):
+    """One blendshape row's widgets: its box, name, weight bar and value, solo and merge buttons."""
+
+    box: Any
+    name: Any
+    bar: Any
+    value: Any
+    solo: Any
+    merge: Any
+
+
+def weight_text(weight: float) -> str:
+    """A weight as its row shows it, two decimals: the bar fills at 1, and an overdriven corrective's
+    weight past 1 (up to the fit's upper bound) is read here."""
+    return f"{weight:4.2f}"
 
 
 def _o3d():
@@ -238,6 +256,7 @@ class StudioWindow:
             name = gui.TextEdit()
             name.set_on_value_changed(lambda text, i=i: self._command("rename", i, text))
             bar = gui.ProgressBar()
+            value = gui.Label(weight_text(0.0))
             solo = gui.Button("S")
             solo.horizontal_padding_em = 0.3
             solo.vertical_padding_em = 0.0
@@ -252,11 +271,11 @@ class StudioWindow:
             delete.horizontal_padding_em = 0.3
             delete.vertical_padding_em = 0.0
             delete.set_on_clicked(lambda i=i: self._command("delete", i))
-            for wdg in (name, bar, solo, merge, delete):
+            for wdg in (name, bar, value, solo, merge, delete):
                 h.add_child(wdg)
             h.visible = False
             r.add_child(h)
-            self.rows.append((h, name, bar, solo, merge))
+            self.rows.append(_Row(h, name, bar, value, solo, merge))
 
     def _layout(self, ctx) -> None:
         gui = self.gui
@@ -441,10 +460,10 @@ class StudioWindow:
             self._on_solo(names.index(self._solo_name))
             self._solo_name = None
         if names != self._names_shown:
-            for i, (h, name, *_) in enumerate(self.rows):
-                h.visible = i < len(names)
-                if i < len(names) and name.text_value != names[i]:
-                    name.text_value = names[i]
+            for i, row in enumerate(self.rows):
+                row.box.visible = i < len(names)
+                if i < len(names) and row.name.text_value != names[i]:
+                    row.name.text_value = names[i]
             if len(names) != len(self._names_shown) or self.paint_group.number_of_items != len(snap.group_names):
                 self.add_group.clear_items()
                 self.add_group.add_item("whole face")
@@ -456,9 +475,11 @@ class StudioWindow:
                         self.paint_group.add_item(g)
                 self.window.set_needs_layout()
             self._names_shown = list(names)
-        for i, (_, _, bar, *_) in enumerate(self.rows[: len(names)]):
-            if i < len(snap.weights):
-                bar.value = float(np.clip(snap.weights[i], 0.0, 1.0))
+        for row, weight in zip(self.rows, snap.weights[: len(names)], strict=False):
+            row.bar.value = float(np.clip(weight, 0.0, 1.0))
+            text = weight_text(float(weight))
+            if row.value.text != text:  # a label's layout costs: set only on change
+                row.value.text = text
 
     def _plot_image(self, snap) -> np.ndarray:
         from facemorph.render import error_plot_image
@@ -488,15 +509,15 @@ class StudioWindow:
             self._merge_first = i
             return
         self._merge_first = None
-        for _, _, _, _, merge in self.rows:
-            merge.is_on = False
+        for row in self.rows:
+            row.merge.is_on = False
         if first != i:
             self._command("merge", first, i)
 
     def _on_solo(self, i: int) -> None:
         self._solo = None if self._solo == i else i
-        for j, (_, _, _, solo, _) in enumerate(self.rows):
-            solo.is_on = self._solo == j
+        for j, row in enumerate(self.rows):
+            row.solo.is_on = self._solo == j
 
     def _screen_distance(self, snap, event) -> np.ndarray:
         """Pixel distance from the mouse to each captured vertex as drawn in the 3D view."""
