@@ -151,14 +151,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_slice(text: str | None) -> slice | None:
+def _parse_slice(text: str | None, flag: str) -> slice | None:
+    """``A:B`` (either end may be left out) as a slice of frame indices; ``flag`` names it in errors."""
     if not text:
         return None
     try:
-        a, b = text.split(":")
-        return slice(int(a) if a else None, int(b) if b else None)
+        a, b = (int(x) if x else None for x in text.split(":"))
     except ValueError:
-        raise UserError(f"--neutral-frames: expected A:B frame indices, got {text!r}") from None
+        raise UserError(f"{flag}: expected A:B frame indices, got {text!r}") from None
+    if a is not None and b is not None and 0 <= a and b <= a:
+        raise UserError(f"{flag}: expected A < B (frames A to B-1), got {text!r}: no frames")
+    return slice(a, b)
 
 
 def cmd_autogen(args: argparse.Namespace) -> int:
@@ -172,8 +175,9 @@ def cmd_autogen(args: argparse.Namespace) -> int:
                                       lip_fit=args.lip_fit, overdrive=args.overdrive)
     except ValueError as exc:
         raise _flag_error(exc) from None
+    neutral_frames = _parse_slice(args.neutral_frames, "--neutral-frames")
     seq = load_sequence(args.sequence, allow_gaps=args.gaps)
-    model, fit = autogen(seq.frames, seq.faces, seq.neutral, settings, _parse_slice(args.neutral_frames))
+    model, fit = autogen(seq.frames, seq.faces, seq.neutral, settings, neutral_frames)
     model.save(args.output)
     summary = fit.summary()
     _emit(args, summary, f"{summary['frames']} frames -> {summary['blendshapes']} blendshapes, "
@@ -359,6 +363,10 @@ def cmd_capture(args: argparse.Namespace) -> int:
                   f"nothing left to do: {output} already holds all {done} frames of {args.input}")
             return 0
     summary = run_capture(args.input, output, settings, resume=args.resume)
+    if not summary["faces_found"]:  # written all the same: the take's record, frame by frame
+        _emit(args, summary, f"{summary['frames']} frames, no face found in any (check the input: lighting, "
+              f"size, --rotate): the session holds no model -> {output}")
+        return 0
     _emit(args, summary, f"{summary['frames']} frames, {summary['faces_found']} with a face, "
           f"{summary['blendshapes']} blendshapes, RMS median {summary['rms_mm_median']} mm, "
           f"{summary['fps']} frames/s, {summary['dropped']} dropped -> {output}")
@@ -492,6 +500,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise UserError(f"--size: expected WxH in pixels, got {args.size!r}") from None
     if args.max_mm is not None and not args.max_mm > 0:
         raise UserError(f"--max-mm: expected > 0 mm, got {args.max_mm}")
+    frames = _parse_slice(args.frames, "--frames")
     out = Path(args.output)
     # one .png is the shapes sheet; frames go to an .mp4 or a folder, never to a path named like a file
     view = args.view or ("shapes" if out.suffix.lower() == ".png" else "error")
@@ -507,7 +516,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         from .retarget.rigs import load_rig
 
         target = load_rig(args.target_model)
-    paths = render_session(session, out, view, _parse_slice(args.frames), (w, h), target=target,
+    paths = render_session(session, out, view, frames, (w, h), target=target,
                            scale_mm=args.max_mm, colour_map=args.colour_map)
     bar.close()
     summary = {"view": view, "written": len(paths), "output": str(out)}

@@ -100,6 +100,12 @@ def save_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any], compressed
     return path
 
 
+#: The first bytes of a zip archive (an .npz: local file header, or an empty archive's end record)
+#: and of a single .npy array.
+ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+NPY_MAGIC = b"\x93NUMPY"
+
+
 def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Load every array of an npz file with ``allow_pickle=False``.
 
@@ -110,6 +116,17 @@ def load_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: is a folder; expected an .npz file (a session or a model)")
     if not path.is_file():
         raise ValueError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        head = fh.read(len(NPY_MAGIC))
+    # np.load takes anything that is neither a zip nor an .npy for a pickle, and refuses it as one:
+    # a video or a text file given by mistake is named for what it is not
+    if not head:
+        raise ValueError(f"{path}: is empty; expected an .npz archive (a session or a model)")
+    if head.startswith(NPY_MAGIC):
+        raise ValueError(f"{path}: a single NumPy array (.npy); expected an .npz archive (a session or a model)")
+    if not head.startswith(ZIP_MAGIC):
+        raise ValueError(f"{path}: not an npz file (a NumPy zip archive: a session or a model); "
+                         f"it starts with {head[:4]!r}")
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}

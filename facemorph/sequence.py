@@ -1,4 +1,9 @@
-"""Mesh sequences on disk: ``SEQ.npz`` with ``frames`` (T, n, 3) cm, ``faces`` (m, 3), optional ``neutral``."""
+"""Mesh sequences on disk: ``SEQ.npz`` with ``frames`` (T, n, 3) cm, ``faces`` (m, 3), optional ``neutral``.
+
+The output of ``facemorph landmarks INPUT --metric`` is one too: its ``metric`` (T, 468, 3) cm in the
+face frame are the frames, on the canonical face's triangles, and its NaN rows are the frames without
+a face (gaps, by that file's own convention).
+"""
 
 from __future__ import annotations
 
@@ -31,9 +36,17 @@ def load_sequence(path: str | Path, allow_gaps: bool = False) -> MeshSequence:
     """Read and validate a mesh sequence; ``ValueError`` naming the file and the problem.
 
     Frames with some NaN coordinates are always refused; whole-NaN frames (no face) only pass with
-    ``allow_gaps``.
+    ``allow_gaps`` (always, in a landmarks file: see the module doc).
     """
     data = load_npz(path)
+    if "frames" not in data and "landmarks" in data:  # facemorph landmarks' file
+        if "metric" not in data:
+            raise ValueError(f"{path}: landmarks in image pixels, no mesh sequence; write them with "
+                             "`facemorph landmarks INPUT --metric` (cm in the face frame), or capture the clip")
+        from .canonical import load_canonical_face
+
+        data = {"frames": data["metric"], "faces": load_canonical_face().faces}
+        allow_gaps = True
     if "frames" not in data or "faces" not in data:
         raise ValueError(f"{path}: expected arrays 'frames' (T, n, 3) and 'faces' (m, 3), got {sorted(data)}")
     frames = np.asarray(data["frames"])

@@ -31,7 +31,6 @@ from __future__ import annotations
 import itertools
 import logging
 import time
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from .blendshapes.generation import GenerationSettings
+from .tomlfile import read_toml
 
 log = logging.getLogger(__name__)
 
@@ -71,11 +71,9 @@ def load_config(path: str | Path) -> SweepConfig:
     """Read and check a sweep file (``ValueError`` naming the key at fault)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"config: {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"config: {path} is not valid TOML ({exc})") from None
+        data = read_toml(path).data  # missing, a folder, not UTF-8 text, a syntax error: named
+    except ValueError as exc:
+        raise ValueError(f"config: {exc}") from None
     inputs = data.get("inputs")
     if not isinstance(inputs, list) or not inputs or not all(isinstance(i, str) for i in inputs):
         raise ValueError(f"inputs: expected a non-empty list of paths or synthetic:SEED in {path}, got {inputs!r}")

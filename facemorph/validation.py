@@ -55,12 +55,15 @@ def check_vertices(name: str, value: ArrayLike, n: int | None = None, allow_nan:
     return v
 
 
-def check_faces(name: str, value: ArrayLike, n_vertices: int | None = None) -> NDArray[np.int64]:
-    """Triangles ``(m, 3) int64`` indexing ``[0, n_vertices)``."""
+def check_faces(name: str, value: ArrayLike, n_vertices: int | None = None, at_least: int = 0) -> NDArray[np.int64]:
+    """Triangles ``(m, 3) int64`` indexing ``[0, n_vertices)``; ``at_least`` of them (1: a surface, not a
+    point cloud)."""
     f = as_array(name, value, np.int64)
     if f.size == 0:
         f = f.reshape(0, 3)
     check_shape(name, f, (None, 3))
+    if len(f) < at_least:
+        raise ValueError(f"{name}: expected a triangle mesh with >= {at_least} faces, got {len(f)}")
     if f.size and f.min() < 0:
         raise ValueError(f"{name}: expected indices >= 0, got minimum {int(f.min())}")
     if n_vertices is not None and f.size and f.max() >= n_vertices:

@@ -211,12 +211,15 @@ def test_bad_sweep_configs_raise(tmp_path):
         'inputs = ["synthetic:1"]\n[[grid]]\nthreshold_mm = []\n': "grid.threshold_mm: expected a non-empty list",
         'inputs = ["synthetic:1"]\n[[grid]]\nthreshold_mm = [-1.0]\n': "threshold_mm: expected > 0",
         'inputs = ["synthetic:1"]\nextra = 1\n': "unknown keys extra",
-        'inputs = [': "not valid TOML",
+        'inputs = [': "TOML syntax error",
     }
     for text, message in cases.items():
         path = tmp_path / "c.toml"
         path.write_text(text)
         with pytest.raises(ValueError, match=message):
             sweep.load_config(path)
-    with pytest.raises(ValueError, match=r"config: .* does not exist"):
+    with pytest.raises(ValueError, match=r"config: .*none\.toml: no such file"):
         sweep.load_config(tmp_path / "none.toml")
+    (tmp_path / "s.npz").write_bytes(b"PK\x03\x04\xb6\xff" + bytes(20))  # a session given by mistake
+    with pytest.raises(ValueError, match=r"config: .*s\.npz: not UTF-8 text, expected a TOML file"):
+        sweep.load_config(tmp_path / "s.npz")

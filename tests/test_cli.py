@@ -128,6 +128,19 @@ def test_bad_values_are_refused_by_their_flag_before_any_model_loads(tmp_path, c
     assert not (tmp_path / "x.npz").exists() and not loaded  # refused before the networks load
 
 
+@pytest.mark.parametrize("args, message", [
+    (["render", "s.npz", "-o", "r", "--frames", "5:2"], "--frames: expected A < B (frames A to B-1), got '5:2'"),
+    (["render", "s.npz", "-o", "r", "--frames", "a:b"], "--frames: expected A:B frame indices, got 'a:b'"),
+    (["autogen", "seq.npz", "-o", "m.npz", "--neutral-frames", "10"],
+     "--neutral-frames: expected A:B frame indices, got '10'"),
+])
+def test_frame_ranges_are_refused_by_their_own_flag(tmp_path, capsys, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)  # the files need not exist: the range is read first
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+
+
 @pytest.mark.parametrize("verb", ["capture", "batch"])
 def test_the_generation_flags_reach_the_capture_generator(verb):
     from facemorph.cli import _capture_settings, build_parser

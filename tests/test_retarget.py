@@ -148,6 +148,23 @@ def test_transfer_validates_its_input(source, dense):
         DeformationTransfer(*dense, np.arange(468), source.neutral).transfer(np.zeros((1, 10, 3)))
 
 
+def test_a_point_cloud_target_is_refused(tmp_path, source, dense, capsys):
+    """A target without faces is named for it: by the file, the registration and the transfer."""
+    no_faces = np.zeros((0, 3), np.int64)
+    with pytest.raises(ValueError, match=r"target_faces: expected a triangle mesh with >= 1 faces, got 0"):
+        register_face(source.neutral, source.faces, dense[0], no_faces)
+    with pytest.raises(ValueError, match=r"target_faces: expected a triangle mesh with >= 1 faces, got 0"):
+        transfer_model(source, dense[0], no_faces, np.arange(468), np.arange(468))
+    cloud = tmp_path / "cloud.obj"
+    cloud.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in dense[0][:50]))
+    session = tmp_path / "s.npz"
+    source.save(session)
+    assert main(["transfer", str(session), "--target", str(cloud), "-o", str(tmp_path / "t.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("cloud.obj: no faces (50 vertices): a target is a triangle mesh, not a point cloud")
+    assert not (tmp_path / "t.npz").exists()
+
+
 @pytest.mark.parametrize("kind", ["triangles", "quads", "slashes", "mixed"])
 def test_obj_faces_read_as_the_line_by_line_reading_gives(tmp_path, kind):
     from facemorph.meshio import read_obj

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 
 import cv2
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from facemorph.cli import main
 from facemorph.files import load_npz, save_npz
+from facemorph.session import Session
 from facemorph.sources import open_source, prefetch, read_image, to_rgb8
 
 
@@ -111,6 +113,17 @@ def test_npz_round_trip_and_refuses_pickles(tmp_path):
     (tmp_path / "trunc.npz").write_bytes((tmp_path / "a.npz").read_bytes()[:40])
     with pytest.raises(ValueError, match="npz"):
         load_npz(tmp_path / "trunc.npz")
+    # what is not an archive is named as such, not taken for a pickle (np.load's reading)
+    (tmp_path / "clip.mp4").write_bytes(b"\x00\x00\x00\x1cftypisom" + bytes(100))
+    with pytest.raises(ValueError, match=r"clip\.mp4: not an npz file") as err:
+        load_npz(tmp_path / "clip.mp4")
+    assert "Python objects" not in str(err.value)
+    np.save(tmp_path / "one.npy", np.arange(3))
+    with pytest.raises(ValueError, match=r"single NumPy array \(\.npy\)"):
+        load_npz(tmp_path / "one.npy")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    with pytest.raises(ValueError, match="is empty"):
+        load_npz(tmp_path / "empty.npz")
 
 
 def test_large_npz_are_stored_small_ones_compressed(tmp_path, monkeypatch):
@@ -149,7 +162,7 @@ def test_cli_landmarks_on_a_clip(tmp_path, astronaut, capsys):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 10
 
 
-def test_cli_no_face_frames_are_nan(tmp_path, capsys):
+def test_cli_no_face_frames_are_nan(tmp_path, capsys, caplog):
     folder = tmp_path / "frames"
     folder.mkdir()
     for i in range(3):
@@ -158,6 +171,13 @@ def test_cli_no_face_frames_are_nan(tmp_path, capsys):
     data = load_npz(tmp_path / "x.npz")
     assert np.isnan(data["landmarks"]).all() and (data["presence"] == 0).all()
     assert json.loads(capsys.readouterr().out)["faces_found"] == 0
+    # a capture of them says so in words (not "RMS median None mm"), and still keeps the take's record
+    with caplog.at_level(logging.INFO, logger="facemorph"):
+        assert main(["capture", str(folder), "-o", str(tmp_path / "c.npz")]) == 0
+    said = [r.getMessage() for r in caplog.records]
+    assert said[-1] == (f"3 frames, no face found in any (check the input: lighting, size, --rotate): the "
+                        f"session holds no model -> {tmp_path / 'c.npz'}"), said
+    assert Session.load(tmp_path / "c.npz").found.sum() == 0
 
 
 def test_cli_user_error_is_one_line_exit_2(tmp_path, capsys):
@@ -183,3 +203,30 @@ def test_console_script_runs(tmp_path):
 
     out = subprocess.run([sys.executable, "-m", "facemorph.cli", "--version"], capture_output=True, text=True)
     assert out.returncode == 0 and "facemorph" in out.stdout
+
+
+def test_autogen_and_fit_read_a_landmarks_file_with_metric_meshes(tmp_path):
+    """`facemorph landmarks --metric` writes a mesh sequence: autogen and fit take it, frames without a
+    face (NaN rows) as gaps; without --metric the file is refused with what to do."""
+    from facemorph.sequence import load_sequence
+    from facemorph.synthetic import synthetic_performance
+
+    perf = synthetic_performance(240, seed=3)
+    metric = perf.frames.astype(np.float32)
+    metric[100:105] = np.nan  # no face there
+    t = len(metric)
+    lm = {"landmarks": np.zeros((t, 478, 3), np.float32), "presence": np.ones(t, np.float32),
+          "timestamps": np.arange(t) / 30.0, "width": np.int64(640), "height": np.int64(480)}
+    save_npz(tmp_path / "pixels.npz", lm)
+    save_npz(tmp_path / "lm.npz", {**lm, "metric": metric})
+    seq = load_sequence(tmp_path / "lm.npz")
+    assert seq.frames.shape == (t, 468, 3) and np.array_equal(seq.faces, perf.faces)
+    assert np.isnan(seq.frames[100:105]).all() and np.isfinite(seq.frames[:100]).all()
+    assert main(["autogen", str(tmp_path / "lm.npz"), "-o", str(tmp_path / "m.npz")]) == 0
+    assert main(["fit", str(tmp_path / "m.npz"), str(tmp_path / "lm.npz"), "-o", str(tmp_path / "w.npz")]) == 0
+    fitted = load_npz(tmp_path / "w.npz")
+    assert fitted["valid"].sum() == t - 5 and np.nanmedian(fitted["rms_mm"]) < 1.0
+    with pytest.raises(ValueError, match=r"pixels\.npz: landmarks in image pixels, no mesh sequence; write them with "
+                       r"`facemorph landmarks INPUT --metric`"):
+        load_sequence(tmp_path / "pixels.npz")
+

@@ -176,7 +176,7 @@ def register_face(source_vertices: NDArray[np.float64], source_faces: NDArray[np
     src = check_vertices("source_vertices", source_vertices)
     sf = check_faces("source_faces", source_faces, len(src))
     tv = check_vertices("target_vertices", target_vertices)
-    tf = check_faces("target_faces", target_faces, len(tv))
+    tf = check_faces("target_faces", target_faces, len(tv), at_least=1)  # the ICP reads a surface
     used = np.unique(tf)
     tree = cKDTree(tv[used])
     closest = _closest_points(tv, tf)

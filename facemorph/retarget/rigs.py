@@ -22,6 +22,7 @@ from ..files import load_npz
 from ..meshio import UNIT_TO_CM, guess_units, read_mesh
 from ..names import name_key
 from ..session import Session
+from ..validation import check_faces
 from .correspondence import (
     ibug68_indices,
     load_landmarks68,
@@ -64,12 +65,14 @@ def to_cm(vertices: NDArray[np.float64], units: str, what: str) -> tuple[float, 
 
 def load_mesh_cm(path: str | Path, units: str = "auto", texture: bool = False
                  ) -> tuple[NDArray[np.float64], NDArray[np.int64], str, SurfaceTexture | None]:
-    """(V cm, F, units of the file, texture) of a target mesh; vertex order kept. The texture (UVs
-    and image: :func:`facemorph.texture.read_textured_mesh`, the same read of the file) only when
-    ``texture`` is asked for and the file has one; else None."""
+    """(V cm, F, units of the file, texture) of a target mesh (``ValueError`` without faces); vertex order
+    kept. The texture (UVs and image: :func:`facemorph.texture.read_textured_mesh`, the same read of the
+    file) only when ``texture`` is asked for and the file has one; else None."""
     from ..texture import read_textured_mesh
 
     v, f, tex = read_textured_mesh(path) if texture else (*read_mesh(path), None)
+    if not len(f):
+        raise ValueError(f"{path}: no faces ({len(v)} vertices): a target is a triangle mesh, not a point cloud")
     factor, units = to_cm(v, units, str(path))
     return v * factor, f, units, tex
 
@@ -176,6 +179,7 @@ def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64]
 
     if method not in TRANSFER_METHODS:
         raise ValueError(f"method: expected one of {TRANSFER_METHODS}, got {method!r}")
+    check_faces("target_faces", target_faces, len(target_vertices), at_least=1)  # the solves are on a surface
     if method == "gradient":
         from .gradient import GradientTransfer
 
