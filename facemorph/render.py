@@ -515,11 +515,20 @@ def _nice_step(span: float, ticks: int = 5) -> float:
     return float(min((m * mag for m in (1.0, 2.0, 2.5, 5.0, 10.0)), key=lambda v: abs(v - raw)))
 
 
+#: The error plot's colours (RGB): the fit's RMS, the growth signal, the threshold, a shape added
+#: (those of the demo's matplotlib figure).
+PLOT_RMS_RGB, PLOT_SIGNAL_RGB = (31, 78, 153), (127, 140, 141)
+PLOT_THRESHOLD_RGB, PLOT_ADDED_RGB = (192, 57, 43), (230, 126, 34)
+
+
 def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating], added_s: NDArray[np.floating],
-                     threshold_mm: float, size: tuple[int, int] = (320, 200)) -> NDArray[np.uint8]:
+                     threshold_mm: float, size: tuple[int, int] = (320, 200),
+                     signal_mm: NDArray[np.floating] | None = None) -> NDArray[np.uint8]:
     """The error over time (the paper's Figure 10) as an RGB image (h, w, 3) uint8 of ``size`` (w, h):
     the RMS error (mm, blue), the threshold (dashed red) and a marker where each shape was added
-    (orange). Drawn with OpenCV in about a millisecond (a matplotlib figure took ~250 ms, which capped
+    (orange). ``signal_mm`` (same length as ``times_s``, NaN where none): what the growth compared
+    with the threshold (the expression the model missed, mm, grey); the markers then sit on it, where
+    it crossed. Drawn with OpenCV in about a millisecond (a matplotlib figure took ~250 ms, which capped
     the studio's display rate); any thread may call it."""
     import cv2
 
@@ -529,8 +538,12 @@ def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating]
     pw, ph = w - left - right, h - top - bottom
     t = np.asarray(times_s, np.float64)
     y = np.asarray(rms_mm, np.float64)
+    sig = None if signal_mm is None else np.asarray(signal_mm, np.float64)
+    if sig is not None and sig.shape != t.shape:
+        raise ValueError(f"signal_mm: expected {t.shape} like times_s, got {sig.shape}")
     t0, t1 = (t[0], max(t[-1], t[0] + 1.0)) if len(t) else (0.0, 1.0)
-    finite = y[np.isfinite(y)]
+    finite = np.concatenate([y, sig if sig is not None else y[:0]])
+    finite = finite[np.isfinite(finite)]
     ymax = max(2.0 * threshold_mm, float(finite.max()) * 1.1 if len(finite) else 0.0, 1e-3)
 
     def px(tt, yy):
@@ -550,16 +563,19 @@ def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating]
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (150, 150, 150), 1)
     ty = int(np.rint(px(t0, threshold_mm)[1]))
     for xx in range(left, left + pw, 8):  # dashed
-        cv2.line(img, (xx, ty), (min(xx + 4, left + pw), ty), (192, 57, 43), 1)
-    if len(t) > 1:
-        ok = np.isfinite(y)
-        xs, ys = px(t[ok], np.minimum(y[ok], ymax))
-        pts = np.round(np.c_[xs, ys] * 16).astype(np.int32)
-        cv2.polylines(img, [pts], False, (31, 78, 153), 1, cv2.LINE_AA, shift=4)
+        cv2.line(img, (xx, ty), (min(xx + 4, left + pw), ty), PLOT_THRESHOLD_RGB, 1)
+    curves = [(y, PLOT_RMS_RGB)] if sig is None else [(sig, PLOT_SIGNAL_RGB), (y, PLOT_RMS_RGB)]
+    for values, colour in curves:  # the RMS drawn last, on top
+        ok = np.isfinite(values)
+        if ok.sum() > 1:
+            xs, ys = px(t[ok], np.minimum(values[ok], ymax))
+            pts = np.round(np.c_[xs, ys] * 16).astype(np.int32)
+            cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
     added = np.asarray(added_s, np.float64)
+    on = curves[0][0]  # the markers sit on the signal that crossed the threshold, when given
     if len(added) and len(t):
-        ya = np.interp(added, t, np.nan_to_num(y)) if len(t) > 1 else np.full(len(added), np.nan_to_num(y[0]))
+        ya = np.interp(added, t, np.nan_to_num(on)) if len(t) > 1 else np.full(len(added), np.nan_to_num(on[0]))
         for xx, yy in zip(*px(added, np.minimum(ya, ymax)), strict=True):
             tri = np.array([[xx - 4, yy - 7], [xx + 4, yy - 7], [xx, yy]], np.int32)
-            cv2.fillPoly(img, [tri], (230, 126, 34), cv2.LINE_AA)
+            cv2.fillPoly(img, [tri], PLOT_ADDED_RGB, cv2.LINE_AA)
     return img

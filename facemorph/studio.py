@@ -121,8 +121,10 @@ class Snapshot:
     ``image``: (h, w, 3) RGB uint8 with the landmark mesh drawn, at most ``DISPLAY_IMAGE_PX``;
     ``captured``: (468, 3) cm, the metric landmarks in the face frame; ``model``: (468, 3) cm, the
     blendshape reconstruction; ``error_cm``: (468,) per-vertex |captured - model|; ``weights``: (k,);
-    ``names``; ``history_t`` / ``history_mm``: seconds and RMS error (mm) over time; ``added_t``:
-    times at which shapes were added; ``threshold_mm``; ``frame``: index; ``capture_fps``.
+    ``names``; ``history_t`` / ``history_mm``: seconds and RMS error (mm) over time;
+    ``history_signal_mm``: what the growth compared with the threshold at those times (mm, NaN where
+    unknown); ``added_t``: times at which shapes were added; ``threshold_mm``; ``frame``: index;
+    ``capture_fps``.
     """
 
     frame: int
@@ -145,6 +147,7 @@ class Snapshot:
     group_weights: NDArray[np.float64] | None = None  # (g, 468) the model's vertex groups
     group_names: list[str] = field(default_factory=list)
     gaze: NDArray[np.float64] | None = None  # (2, 2) yaw, pitch (rad) per eye (facemorph.gaze)
+    history_signal_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
 
 class StudioEngine:
@@ -171,7 +174,7 @@ class StudioEngine:
         self._step = threading.Event()
         self._lock = threading.Lock()
         self._latest: Snapshot | None = None
-        self._history: deque[tuple[float, float]] = deque(maxlen=HISTORY_FRAMES)
+        self._history: deque[tuple[float, float, float]] = deque(maxlen=HISTORY_FRAMES)  # t, RMS, signal
         self._thread: threading.Thread | None = None
         self._times: deque[float] = deque(maxlen=30)
         self.session = None  # the capture's session at the end (or the played one)
@@ -303,7 +306,7 @@ class StudioEngine:
         t = float(rows.last("timestamps"))
         found = bool(rows.last("found"))
         if found and np.isfinite(rows.last("rms_mm")):
-            self._history.append((t, float(rows.last("rms_mm"))))
+            self._history.append((t, float(rows.last("rms_mm")), float(rows.last("signal_mm"))))
         gen = cap.generator
         model = gen.model if gen is not None else None
         captured = cap.last_metric if found else None
@@ -366,7 +369,7 @@ class StudioEngine:
         self._times.append(now)
         fps = (len(self._times) - 1) / (self._times[-1] - self._times[0]) if len(self._times) > 1 and \
             self._times[-1] > self._times[0] else 0.0
-        hist = np.asarray(self._history, np.float64).reshape(-1, 2)
+        hist = np.asarray(self._history, np.float64).reshape(-1, 3)
         model = self.current_model()
         snap = Snapshot(frame, t, img, None if captured is None else np.array(captured),
                         recon, err, np.array(weights, np.float64), names, face.faces, hist[:, 0], hist[:, 1],
@@ -374,7 +377,7 @@ class StudioEngine:
                         retarget, None if self._retarget is None else self._retarget.faces, status,
                         None if model is None else model.group_weights.copy(),
                         [] if model is None else list(model.group_names),
-                        None if gaze is None or not np.isfinite(gaze).all() else np.array(gaze))
+                        None if gaze is None or not np.isfinite(gaze).all() else np.array(gaze), hist[:, 2])
         with self._lock:
             self._latest = snap
         if self.on_snapshot is not None:
@@ -414,7 +417,8 @@ class StudioEngine:
                 captured = s.metric[i].astype(np.float64)
                 err = np.linalg.norm(captured - recon, axis=1)
             if found and np.isfinite(s.rms_mm[i]):
-                self._history.append((float(s.timestamps[i]), float(s.rms_mm[i])))
+                signal = float(s.signal_mm[i]) if s.signal_mm is not None else np.nan
+                self._history.append((float(s.timestamps[i]), float(s.rms_mm[i]), signal))
             image = video.frame_at(float(s.timestamps[i])) if video is not None else None
             lm = s.landmarks[i] if s.landmarks is not None else None
             if lm is None and image is not None and found:

@@ -183,6 +183,20 @@ def test_error_plot_draws_the_curve_threshold_and_markers():
     assert ((r > 200) & (g > 100) & (g < 150) & (b < 60)).any()  # a shape-added marker
     empty = error_plot_image(np.zeros(0), np.zeros(0), np.zeros(0), 1.0)
     assert empty.shape == (200, 320, 3)
+    # with the growth signal: its grey curve, and the marker on it (where it crossed), not on the RMS
+    from facemorph.render import PLOT_ADDED_RGB, PLOT_SIGNAL_RGB
+
+    signal = np.where(np.abs(t - 3.0) < 0.2, 1.6, 0.8)
+    rms = np.full(len(t), 0.2)
+    img = error_plot_image(t, rms, np.array([3.0]), 1.0, (320, 200), signal).astype(int)
+    grey = (np.abs(img - PLOT_SIGNAL_RGB) < 25).all(axis=2)
+    assert grey.sum() > 100
+    rows = np.flatnonzero((np.abs(img - PLOT_ADDED_RGB) < 20).all(axis=2).any(axis=1))
+    plot_h = 200 - 6 - 20
+    top_of_marker_mm = (200 - 20 - rows.max()) / plot_h * 2.0  # the scale runs to 2x the threshold
+    assert top_of_marker_mm > 1.0  # the marker's tip is at the signal's 1.6 mm, above the threshold
+    with pytest.raises(ValueError, match=r"signal_mm: expected \(300,\) like times_s, got \(3,\)"):
+        error_plot_image(t, rms, np.zeros(0), 1.0, signal_mm=np.zeros(3))
 
 
 def _rig_session(frames: int = 120) -> tuple[Session, np.ndarray]:

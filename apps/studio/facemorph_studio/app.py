@@ -104,7 +104,7 @@ class StudioWindow:
         self.left = gui.Vert(0.25 * em, gui.Margins(0.25 * em, 0.25 * em, 0.25 * em, 0.25 * em))
         self.left.add_child(self._caption("Video and landmarks"))
         self.left.add_child(self.video)
-        self.left.add_child(self._caption("Fit error: RMS (mm) over time (s)"))
+        self.left.add_child(self._caption("Fit RMS (blue), missed expression (grey), mm"))
         self.left.add_child(self.plot)
         w.add_child(self.left)
 
@@ -484,7 +484,9 @@ class StudioWindow:
     def _plot_image(self, snap) -> np.ndarray:
         from facemorph.render import error_plot_image
 
-        return error_plot_image(snap.history_t, snap.history_mm, snap.added_t, snap.threshold_mm, (LEFT_W - 8, PLOT_H))
+        signal = snap.history_signal_mm if np.isfinite(snap.history_signal_mm).any() else None
+        return error_plot_image(snap.history_t, snap.history_mm, snap.added_t, snap.threshold_mm, (LEFT_W - 8, PLOT_H),
+                                signal)
 
     # --- events -------------------------------------------------------------------------------------------
 
