@@ -385,6 +385,17 @@ def test_garbage_frames_do_not_grow_the_model(face):
     assert gen.model.n_shapes == 0
 
 
+def test_the_growth_signal_is_that_of_the_frame_or_none(face):
+    """What a frame's growth test compared with the threshold is never a previous frame's: a frame
+    that is not tested (grow=False: a covered mouth, a settling track) has none."""
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"))
+    jaw = face.vertices + 1.5 * expression_fields()["jaw_open"]
+    gen.step(jaw, 0)
+    assert gen.last_signal_mm > gen.settings.threshold_mm  # a jaw the empty model misses
+    gen.step(jaw, 1, grow=False)
+    assert np.isnan(gen.last_signal_mm)
+
+
 def test_neutral_estimate_is_robust():
     perf = synthetic_performance(300, seed=7)
     neutral, used = estimate_neutral(perf.frames)

@@ -228,7 +228,8 @@ class AutoGenerator:
         self.extended = 0
         self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`)
         #: what the last frame's generation test compared with the threshold (mm): the largest group
-        #: RMS of the regularised residual (default policy), or the frame RMS (paper policy)
+        #: RMS of the regularised residual (default policy), or the frame RMS (paper policy); NaN when
+        #: the frame grew nothing untested (a frozen model, a covered mouth, a settling track)
         self.last_signal_mm = float("nan")
 
     # --- shapes -----------------------------------------------------------------------------------
@@ -471,6 +472,7 @@ class AutoGenerator:
         target = self.targets(named_target)
         res = self.solver.fit(frame, target=target)
         s = self.settings
+        self.last_signal_mm = float("nan")  # until this frame's growth test gives one (never stale)
         if self.generate and grow and res.rms_mm <= s.max_plausible_mm:
             self._remember(frame, named_target)
             # growth looks at what the shapes cannot explain geometrically: the fit without the pulls
