@@ -501,6 +501,66 @@ def test_parallel_shapes_are_merged_and_the_rest_kept(face):
     assert np.median(fit.rms_mm) < 0.5
 
 
+def test_shapes_that_move_together_across_groups_are_joined(face):
+    """A jaw that the halves split into a left and a right shape, always at the same weight, becomes
+    one shape in the joined group (the sum of the two effective deltas: the same motion); a brow of
+    the left half that moves on its own stays; growth never adds to the joined group."""
+    from facemorph.blendshapes.generation import JOINED_GROUP
+
+    fields = expression_fields()
+    base = initial_model(face.vertices, face.faces, "halves")
+    jaw, brow = fields["jaw_open"], fields["brow_raise"]
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=base.group_weights,
+                            group_names=base.group_names, deltas=np.stack([jaw, jaw, brow]),
+                            names=["jaw_l", "jaw_r", "brow_l"], shape_group=np.array([0, 1, 0]))
+    rng = np.random.default_rng(8)
+    w = rng.uniform(0, 1, (400, 2)) * (rng.uniform(size=(400, 2)) < 0.5)
+    gen = AutoGenerator(model, GenerationSettings(groups="halves"))
+    motion = model.effective_deltas()
+    truth = face.vertices + w[:, 0, None, None] * (motion[0] + motion[1]) + w[:, 1, None, None] * motion[2]
+    for f in truth + rng.normal(0, 0.02, truth.shape):
+        gen._remember(f)
+    removed = gen.prune()
+    m = gen.model
+    assert m.group_names == [*base.group_names, JOINED_GROUP] and np.allclose(m.group_weights[-1], 1.0)
+    assert len(removed) == 1 and m.n_shapes == 2 and "brow_l" in m.names
+    joined = m.names.index(({"jaw_l", "jaw_r"} - set(removed)).pop())  # the set keeps one name
+    assert m.shape_group[joined] == 2 and m.shape_group[m.names.index("brow_l")] == 0
+    cos = np.vdot(m.effective_delta(joined), jaw) / np.linalg.norm(m.effective_delta(joined)) / np.linalg.norm(jaw)
+    assert cos > 0.99  # the whole jaw, both halves
+    fit = gen.solver.fit_many(truth)
+    assert np.median(fit.rms_mm) < 0.1  # the same motion as before, one shape fewer
+    assert 2 not in gen._generation_groups()
+    gen.step(face.vertices + 1.5 * fields["smile_left"], 0)  # a new motion grows in the halves only
+    assert set(gen.model.shape_group[2:].tolist()) <= {0, 1} and gen.model.n_shapes > 2
+
+
+def test_a_joined_shape_splits_into_its_groups_parts_for_matching(face):
+    """split_joined gives a joined shape's parts by the groups it was joined across (summing to it,
+    owned by it); a geometric match drives a rig of half-face jaws with both halves at ~1."""
+    from dataclasses import replace
+
+    from facemorph.blendshapes.generation import JOINED_GROUP, split_joined
+    from facemorph.retarget.rigs import match_rigs
+
+    jaw, brow = expression_fields()["jaw_open"], expression_fields()["brow_raise"]
+    halves = initial_model(face.vertices, face.faces, "halves")
+    model = BlendshapeModel(face.vertices, face.faces, np.vstack([halves.group_weights, np.ones((1, 468))]),
+                            [*halves.group_names, JOINED_GROUP], np.stack([brow, jaw]), ["brow_l", "jaw"],
+                            np.array([0, 2]))
+    parts, owner, names = split_joined(model)
+    assert names == ["brow_l", "jaw@left", "jaw@right"] and owner.tolist() == [0, 1, 1]
+    assert np.allclose(parts[1] + parts[2], jaw) and np.allclose(parts[0], model.effective_delta(0))
+    target = replace(halves, deltas=np.stack([jaw, jaw]), names=["jawLeft_half", "jawRight_half"],
+                     shape_group=np.array([0, 1]))
+    cmap = match_rigs(model, target, np.arange(468), np.arange(468), sparsity=0.0)
+    assert cmap.source_names == ["brow_l", "jaw"] and cmap.matrix.shape == (2, 2)
+    assert np.allclose(cmap.matrix[:, 1], 1.0, atol=0.02) and cmap.fit_error[1] < 0.02
+    plain = replace(model, group_weights=halves.group_weights, group_names=halves.group_names,
+                    shape_group=np.array([0, 0]))
+    assert split_joined(plain)[2] == ["brow_l", "jaw"]  # nothing joined: the shapes as they are
+
+
 def test_named_shapes_are_never_pruned(face):
     fields = expression_fields()
     rng = np.random.default_rng(5)

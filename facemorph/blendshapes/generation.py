@@ -59,6 +59,16 @@ MDL_REFINE = 2
 #: Two shapes of one group whose effective deltas have at least this cosine are one motion: the one
 #: the frames use less is removed, and the refinement lets the other absorb it.
 MERGE_COS = 0.95
+#: Generated shapes of different vertex groups whose weights move together on the remembered frames
+#: (cosine of their weight columns at least this) are one motion that the groups split: at the end of
+#: a take they are joined into one shape, the sum of their effective deltas, in the JOINED_GROUP
+#: (weight 1 on every vertex), and refined. benchmarks/blendshapes.py (held-out RMS, shapes, x PCA):
+#: d3 0.745 mm with 25 (1.19x) -> 0.753 with 18 (1.11x), d9 1.240 with 18 (1.59x) -> 1.239 with 16
+#: (1.44x); the synthetic sets' shapes move independently and none is joined. At 0.9 d3's RMS rose
+#: to 0.890 mm; at 0.97 d9 joined nothing.
+JOIN_COS = 0.95
+#: The vertex group of joined shapes (a whole-face group); growth never adds a shape to it.
+JOINED_GROUP = "joined"
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
 REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
@@ -379,11 +389,16 @@ class AutoGenerator:
         return float(np.sqrt(max(r @ (m3 * r), 0.0) / norm2))
 
     def _generation_groups(self) -> list[int]:
-        """The vertex groups that generated shapes go in: all but a template rig's own group."""
+        """The vertex groups that generated shapes grow in: all but a template rig's own group and the
+        group of joined shapes (:data:`JOINED_GROUP`)."""
         from .template import rig_group
 
-        rig = rig_group(self.model)
-        return [g for g in range(len(self.model.group_weights)) if g != rig]
+        skip = {rig_group(self.model), self._joined_group()}
+        return [g for g in range(len(self.model.group_weights)) if g not in skip]
+
+    def _joined_group(self) -> int | None:
+        names = self.model.group_names
+        return names.index(JOINED_GROUP) if JOINED_GROUP in names else None
 
     def n_generated(self) -> int:
         """Shapes the generator made (all of them without a template rig; the correctives with one)."""
@@ -581,9 +596,15 @@ class AutoGenerator:
     def shape_worth(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """What each shape is worth on the remembered frames, in units of its description cost
         (:data:`MDL_KEEP`), and the (k, k) cosines between the effective shapes (M-weighted)."""
+        worth, cos, _ = self._shape_statistics()
+        return worth, cos
+
+    def _shape_statistics(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`shape_worth`, and the (k, k) Gram matrix of the shapes' weights on the remembered
+        frames (A^T A: how much each moves, and with which others)."""
         k = self.model.n_shapes
         if k == 0 or self._buffered < 2:
-            return np.full(k, np.inf), np.zeros((k, k))
+            return np.full(k, np.inf), np.zeros((k, k)), np.zeros((k, k))
         x = self._buffer[: self._buffered]
         sv = self.solver
         a = sv.solve_many(x, chain=False, targets=self._buffer_target_rows())
@@ -594,15 +615,16 @@ class AutoGenerator:
         gain = (a**2).sum(axis=0) / np.maximum(np.diag(h_inv), 1e-300)
         cost = max(p * sigma2 * np.log(len(x)), 1e-300)
         norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
-        return gain / cost, sv._gram / np.outer(norms, norms)
+        return gain / cost, sv._gram / np.outer(norms, norms), a.T @ a
 
     def prune(self, rounds: int = MDL_ROUNDS) -> list[str]:
-        """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`) and merge
-        near-parallel ones (:data:`MERGE_COS`), refining the rest after each round; named shapes stay.
-        Returns the names removed."""
+        """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`), merge
+        near-parallel ones of one group (:data:`MERGE_COS`) and join those of different groups that
+        move together (:data:`JOIN_COS`), refining the rest after each round; named shapes stay.
+        Returns the names removed (a joined set keeps its first shape's name)."""
         removed: list[str] = []
         for _ in range(rounds):
-            worth, cos = self.shape_worth()
+            worth, cos, weight_gram = self._shape_statistics()
             generated = ~self.named()
             weak = np.flatnonzero(generated & (worth < MDL_KEEP))
             drop = set(weak[np.argsort(worth[weak])][: max(1, len(weak) // 2)].tolist()) if len(weak) else set()
@@ -610,14 +632,61 @@ class AutoGenerator:
             for i, j in zip(*np.nonzero(np.triu(np.abs(cos) >= MERGE_COS, 1) & same), strict=True):
                 if generated[i] and generated[j] and not drop & {int(i), int(j)}:
                     drop.add(int(i) if worth[i] < worth[j] else int(j))
-            if not drop:
+            joins = self._joins(weight_gram, generated, drop)
+            if not drop and not joins:
                 break
             removed += [self.model.names[j] for j in sorted(drop)]
-            self.remove_shapes(sorted(drop))
+            removed += [self.model.names[j] for c in joins for j in c[1:]]
+            self._join_and_remove(joins, drop)
             self.refine(MDL_REFINE)
         if removed:
-            log.info("removed %d shapes that did not pay for themselves: %s", len(removed), ", ".join(removed))
+            log.info("removed %d shapes (unpaid for, merged or joined): %s", len(removed), ", ".join(removed))
         return removed
+
+    def _joins(self, weight_gram: NDArray[np.float64], generated: NDArray[np.bool_], drop: set[int]
+               ) -> list[list[int]]:
+        """Sets of generated shapes, each from a different generation group, whose weights pairwise move
+        together (:data:`JOIN_COS`); each set starts with its most-used shape, whose name it keeps."""
+        groups = self.model.shape_group
+        moved = np.sqrt(np.maximum(np.diag(weight_gram), 1e-300))
+        together = weight_gram / np.outer(moved, moved)
+        allowed = set(self._generation_groups())
+        free = [int(j) for j in np.argsort(-moved) if generated[j] and j not in drop and groups[j] in allowed]
+        taken: set[int] = set()
+        out = []
+        for i in free:
+            if i in taken:
+                continue
+            members = [i]
+            for j in free:
+                if j not in taken and groups[j] not in {groups[m] for m in members} \
+                        and all(together[j, m] >= JOIN_COS for m in members):
+                    members.append(j)
+            if len(members) > 1:
+                taken.update(members)
+                out.append(members)
+        return out
+
+    def _join_and_remove(self, joins: list[list[int]], drop: set[int]) -> None:
+        """Replace each set in ``joins`` by one shape in the joined group (the sum of their effective
+        deltas, so the model's motion is unchanged), and delete the shapes in ``drop``."""
+        model = self.model
+        if joins:
+            g = self._joined_group()
+            if g is None:  # made on first use: weight 1 on every vertex
+                model = replace(model, group_weights=np.vstack([model.group_weights, np.ones((1, model.n_vertices))]),
+                                group_names=[*model.group_names, JOINED_GROUP])
+                g = len(model.group_names) - 1
+            eff = model.effective_deltas()
+            deltas, groups = model.deltas.copy(), model.shape_group.copy()
+            for members in joins:
+                deltas[members[0]] = eff[members].sum(axis=0)
+                groups[members[0]] = g
+                self.usage[members[0]] = self.usage[members].max()
+            log.info("joined shapes that move together across vertex groups: %s",
+                     "; ".join(" + ".join(model.names[j] for j in c) for c in joins))
+            self._install(replace(model, deltas=deltas, shape_group=groups))
+        self.remove_shapes(sorted(drop | {j for c in joins for j in c[1:]}))
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
@@ -665,6 +734,37 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
             w[i, :] = 0.0
             w[i, : len(r)] = r[:k]
     return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at), gen.solver.upper.copy())
+
+
+def split_joined(model: BlendshapeModel) -> tuple[NDArray[np.float64], NDArray[np.int64], list[str]]:
+    """The model's effective deltas with each joined shape (:data:`JOINED_GROUP`) split again by the
+    vertex groups it was joined across, for what reads shapes as local motions (a geometric match onto
+    another rig): its parts sum to it, and all move with its one weight.
+
+    Returns
+    -------
+    parts : (p, n, 3) float64 cm, p >= k; owner : (p,) int64, the shape each part belongs to;
+    names : p names (a part is ``"<shape>@<group>"``).
+    """
+    eff = model.effective_deltas()
+    if JOINED_GROUP not in model.group_names:
+        return eff, np.arange(model.n_shapes), list(model.names)
+    from .template import RIG_GROUP
+
+    joined = model.group_names.index(JOINED_GROUP)
+    local = [g for g, name in enumerate(model.group_names) if name not in (JOINED_GROUP, RIG_GROUP)]
+    parts, owner, names = [], [], []
+    for j, name in enumerate(model.names):
+        if model.shape_group[j] != joined or not local:
+            parts.append(eff[j])
+            owner.append(j)
+            names.append(name)
+            continue
+        for g in local:  # the generation groups partition the face: the parts sum to the shape
+            parts.append(model.group_weights[g][:, None] * eff[j])
+            owner.append(j)
+            names.append(f"{name}@{model.group_names[g]}")
+    return np.stack(parts) if parts else eff, np.asarray(owner, np.int64), names
 
 
 def initial_model(neutral: NDArray[np.float64], faces: NDArray[np.int64], groups: str = "three") -> BlendshapeModel:

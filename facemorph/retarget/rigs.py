@@ -203,9 +203,28 @@ def transfer_model(source: BlendshapeModel, target_vertices: NDArray[np.float64]
 
 def match_rigs(source: BlendshapeModel, target: BlendshapeModel, source_index: NDArray[np.int64],
                target_index: NDArray[np.int64], **kwargs: Any) -> ConversionMap:
-    """The conversion matrix from ``source``'s shapes to ``target``'s by geometry at the correspondences."""
-    return match_by_geometry(source.neutral[source_index], source.effective_deltas()[:, source_index], source.names,
+    """The conversion matrix from ``source``'s shapes to ``target``'s by geometry at the correspondences.
+
+    A joined shape (one motion the take showed across vertex groups) is matched part by part, as the
+    local motions it is made of (:func:`facemorph.blendshapes.generation.split_joined`), and drives the
+    sum of its parts' matches: a target of local shapes (a mouth, a brow) expresses its parts, not
+    the whole. Its fit error is its worst part's.
+    """
+    from ..blendshapes.generation import split_joined
+
+    parts, owner, part_names = split_joined(source)
+    cmap = match_by_geometry(source.neutral[source_index], parts[:, source_index], part_names,
                              target.neutral, target.effective_deltas(), target.names, target_index, **kwargs)
+    if len(owner) == source.n_shapes:
+        return cmap
+    gather = np.zeros((len(owner), source.n_shapes))
+    gather[np.arange(len(owner)), owner] = 1.0
+    error = None
+    if cmap.fit_error is not None:
+        error = np.zeros(source.n_shapes)
+        np.maximum.at(error, owner, cmap.fit_error)
+    return ConversionMap(list(source.names), cmap.target_names, cmap.matrix @ gather, error,
+                         comment=f"{cmap.comment}; joined shapes matched by their parts")
 
 
 def retarget_session(session: Session, cmap: ConversionMap, target: BlendshapeModel,
