@@ -13,7 +13,9 @@ Policies
     its norm lies outside the span of the existing shapes.
     Frames whose error is implausibly large (``max_plausible_mm``: tracking failure, occlusion) never
     create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
-    skipped when every shape is in use.
+    skipped when every shape is in use. At the end of a take (:meth:`AutoGenerator.finish`) the
+    shapes are refined, those that do not pay for themselves are removed, near-parallel ones of a
+    group merged, and ones of different groups that move together joined (:data:`JOIN_COS`).
 
 Both refit the frame after adding, so the reported weights and error include the new shapes.
 """
