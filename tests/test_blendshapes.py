@@ -303,12 +303,18 @@ def test_groups_toml(tmp_path, face):
     for text, msg in [("[other]\nx = 1\n", "line 1: unknown key 'other'"),
                       ("[groups.a]\nverts = [1]\n", "line 2: unknown key 'verts' in \\[groups.a\\]"),
                       ("[groups.a]\n\nvertices = ['x']\n", "line 3: group 'a': 'vertices' must be a non-empty list"),
-                      ("[groups.a]\nvertices = [9999]\n", r"line 2: group 'a': vertex indices must be in \[0, 468\)")]:
+                      ("[groups.a]\nvertices = [9999]\n", r"line 2: group 'a': vertex indices must be in \[0, 468\)"),
+                      ("[groups.joined]\nvertices = [1]\n", r"line 1: group 'joined': the name is facemorph's own"),
+                      ("[groups.rig]\nvertices = [1]\n", r"line 1: group 'rig': the name is facemorph's own")]:
         bad.write_text(text)
         with pytest.raises(ValueError, match=msg):
             load_groups_toml(bad, face.vertices, face.faces)
     with pytest.raises(ValueError, match="two groups' cores"):
         harmonic_groups(face.vertices, face.faces, [np.array([1, 2]), np.array([2, 3])])
+    from facemorph.blendshapes.groups import JOINED_GROUP, RESERVED_GROUPS
+    from facemorph.blendshapes.template import RIG_GROUP
+
+    assert set(RESERVED_GROUPS) == {RIG_GROUP, JOINED_GROUP}  # the engine's own groups, all reserved
 
 
 def test_laplacian_smoothing_strips_noise_keeps_signal(face):

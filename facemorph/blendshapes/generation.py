@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..validation import check_faces, check_vertices
-from .groups import resolve_groups
+from .groups import JOINED_GROUP, resolve_groups
 from .model import BlendshapeModel
 from .neutral import estimate_neutral
 from .regularise import DEFAULT_LAMBDA_CM2, LIP_FIT_WEIGHT, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
@@ -69,8 +69,6 @@ MERGE_COS = 0.95
 #: (1.44x); the synthetic sets' shapes move independently and none is joined. At 0.9 d3's RMS rose
 #: to 0.890 mm; at 0.97 d9 joined nothing.
 JOIN_COS = 0.95
-#: The vertex group of joined shapes (a whole-face group); growth never adds a shape to it.
-JOINED_GROUP = "joined"
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
 REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")

@@ -24,6 +24,12 @@ from ..canonical import NUM_VERTICES, load_canonical_face
 from ..tomlfile import read_toml
 
 PRESETS = ("none", "halves", "three", "five")
+#: The vertex group of shapes joined across groups (facemorph.blendshapes.generation.JOIN_COS): weight
+#: 1 on every vertex; growth never adds to it.
+JOINED_GROUP = "joined"
+#: Group names the engine gives its own groups: the ARKit rig's (template.RIG_GROUP) and the joined
+#: shapes'. A groups file may not use them.
+RESERVED_GROUPS = ("rig", JOINED_GROUP)
 #: Harmonic weights under this are dropped (then renormalised): compact support, soft boundaries.
 DEFAULT_CUTOFF = 0.1
 
@@ -115,6 +121,9 @@ def load_groups_toml(path: str | Path, vertices: NDArray[np.float64], faces: NDA
     n = len(vertices)
     names, cores = [], []
     for name, table in groups.items():
+        if name in RESERVED_GROUPS:
+            raise doc.error(f"group {name!r}: the name is facemorph's own (reserved: {', '.join(RESERVED_GROUPS)})",
+                            "groups", name)
         if not isinstance(table, dict):
             raise doc.error(f"group {name!r}: expected a table with the key 'vertices'", "groups", name)
         doc.check_keys(table, {"vertices"}, "groups", name)
