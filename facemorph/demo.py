@@ -315,16 +315,21 @@ def plot_error(session, path: Path, threshold_mm: float) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .render import PLOT_ADDED_RGB, PLOT_RMS_RGB, PLOT_SIGNAL_RGB, PLOT_THRESHOLD_RGB
+
+    def rgb(c: tuple[int, int, int]) -> tuple[float, ...]:
+        return tuple(x / 255.0 for x in c)
+
     t = session.timestamps - session.timestamps[0]
     fig, ax = plt.subplots(figsize=(9, 3.2), dpi=110)
     signal = session.signal_mm if session.signal_mm is not None else session.rms_mm
-    ax.plot(t, signal, lw=1.0, color="#7f8c8d", label="missed expression at capture (mm)")
-    ax.plot(t, session.rms_mm, lw=1.2, color="#1f4e99", label="fit RMS, final model (mm)")
-    ax.axhline(threshold_mm, color="#c0392b", ls="--", lw=1, label=f"threshold {threshold_mm:g} mm")
+    ax.plot(t, signal, lw=1.0, color=rgb(PLOT_SIGNAL_RGB), label="missed expression at capture (mm)")
+    ax.plot(t, session.rms_mm, lw=1.2, color=rgb(PLOT_RMS_RGB), label="fit RMS, final model (mm)")
+    ax.axhline(threshold_mm, color=rgb(PLOT_THRESHOLD_RGB), ls="--", lw=1, label=f"threshold {threshold_mm:g} mm")
     added = np.asarray(session.added_at, int)
     added = added[(added >= 0) & (added < len(t))]
     if len(added):
-        ax.plot(t[added], signal[added], "v", color="#e67e22", ms=5, label="shape added")
+        ax.plot(t[added], signal[added], "v", color=rgb(PLOT_ADDED_RGB), ms=5, label="shape added")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("RMS error (mm)")
     ax.set_title(session.shapes_line())

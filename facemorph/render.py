@@ -572,7 +572,8 @@ def error_plot_image(times_s: NDArray[np.floating], rms_mm: NDArray[np.floating]
             pts = np.round(np.c_[xs, ys] * 16).astype(np.int32)
             cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA, shift=4)
     added = np.asarray(added_s, np.float64)
-    on = curves[0][0]  # the markers sit on the signal that crossed the threshold, when given
+    # the markers sit on the signal that crossed the threshold, when there is one
+    on = sig if sig is not None and np.isfinite(sig).any() else y
     if len(added) and len(t):
         ya = np.interp(added, t, np.nan_to_num(on)) if len(t) > 1 else np.full(len(added), np.nan_to_num(on[0]))
         for xx, yy in zip(*px(added, np.minimum(ya, ymax)), strict=True):

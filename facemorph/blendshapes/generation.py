@@ -238,8 +238,8 @@ class AutoGenerator:
         self.extended = 0
         self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`)
         #: what the last frame's generation test compared with the threshold (mm): the largest group
-        #: RMS of the regularised residual (default policy), or the frame RMS (paper policy); NaN when
-        #: the frame grew nothing untested (a frozen model, a covered mouth, a settling track)
+        #: RMS of the regularised residual (default policy), or the frame RMS (paper policy); NaN for
+        #: a frame the growth did not test (a frozen model, a covered mouth, a settling track)
         self.last_signal_mm = float("nan")
 
     # --- shapes -----------------------------------------------------------------------------------

@@ -484,7 +484,7 @@ class StudioWindow:
     def _plot_image(self, snap) -> np.ndarray:
         from facemorph.render import error_plot_image
 
-        signal = snap.history_signal_mm if np.isfinite(snap.history_signal_mm).any() else None
+        signal = snap.history_signal_mm if len(snap.history_signal_mm) == len(snap.history_t) else None
         return error_plot_image(snap.history_t, snap.history_mm, snap.added_t, snap.threshold_mm, (LEFT_W - 8, PLOT_H),
                                 signal)
 
