@@ -389,16 +389,7 @@ class AutoGenerator:
         return float(np.sqrt(max(r @ (m3 * r), 0.0) / norm2))
 
     def _generation_groups(self) -> list[int]:
-        """The vertex groups that generated shapes grow in: all but a template rig's own group and the
-        group of joined shapes (:data:`JOINED_GROUP`)."""
-        from .template import rig_group
-
-        skip = {rig_group(self.model), self._joined_group()}
-        return [g for g in range(len(self.model.group_weights)) if g not in skip]
-
-    def _joined_group(self) -> int | None:
-        names = self.model.group_names
-        return names.index(JOINED_GROUP) if JOINED_GROUP in names else None
+        return generation_groups(self.model)
 
     def n_generated(self) -> int:
         """Shapes the generator made (all of them without a template rig; the correctives with one)."""
@@ -672,7 +663,7 @@ class AutoGenerator:
         deltas, so the model's motion is unchanged), and delete the shapes in ``drop``."""
         model = self.model
         if joins:
-            g = self._joined_group()
+            g = joined_group(model)
             if g is None:  # made on first use: weight 1 on every vertex
                 model = replace(model, group_weights=np.vstack([model.group_weights, np.ones((1, model.n_vertices))]),
                                 group_names=[*model.group_names, JOINED_GROUP])
@@ -736,6 +727,18 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
     return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at), gen.solver.upper.copy())
 
 
+def joined_group(model: BlendshapeModel) -> int | None:
+    """Index of the group of joined shapes (:data:`JOINED_GROUP`), or None (nothing joined yet)."""
+    return model.group_names.index(JOINED_GROUP) if JOINED_GROUP in model.group_names else None
+
+
+def generation_groups(model: BlendshapeModel) -> list[int]:
+    """The vertex groups that generated shapes grow in: all but a template rig's own group and the
+    group of joined shapes. They partition the face (harmonic weights sum to 1)."""
+    skip = {rig_group(model), joined_group(model)}
+    return [g for g in range(len(model.group_weights)) if g not in skip]
+
+
 def split_joined(model: BlendshapeModel) -> tuple[NDArray[np.float64], NDArray[np.int64], list[str]]:
     """The model's effective deltas with each joined shape (:data:`JOINED_GROUP`) split again by the
     vertex groups it was joined across, for what reads shapes as local motions (a geometric match onto
@@ -747,12 +750,10 @@ def split_joined(model: BlendshapeModel) -> tuple[NDArray[np.float64], NDArray[n
     names : p names (a part is ``"<shape>@<group>"``).
     """
     eff = model.effective_deltas()
-    if JOINED_GROUP not in model.group_names:
+    joined = joined_group(model)
+    if joined is None:
         return eff, np.arange(model.n_shapes), list(model.names)
-    from .template import RIG_GROUP
-
-    joined = model.group_names.index(JOINED_GROUP)
-    local = [g for g, name in enumerate(model.group_names) if name not in (JOINED_GROUP, RIG_GROUP)]
+    local = generation_groups(model)
     parts, owner, names = [], [], []
     for j, name in enumerate(model.names):
         if model.shape_group[j] != joined or not local:
@@ -760,7 +761,7 @@ def split_joined(model: BlendshapeModel) -> tuple[NDArray[np.float64], NDArray[n
             owner.append(j)
             names.append(name)
             continue
-        for g in local:  # the generation groups partition the face: the parts sum to the shape
+        for g in local:  # a partition of the face: the parts sum to the shape
             parts.append(model.group_weights[g][:, None] * eff[j])
             owner.append(j)
             names.append(f"{name}@{model.group_names[g]}")
