@@ -16,7 +16,8 @@ Every method runs on every data set in the same run, and every table shows every
     The shared real clips' metric landmarks (the capture's geometry and filter, no rig), first half
     to learn from, second half held out; errors against the observed landmarks (no truth).
 
-Methods: facemorph's default policy, the paper's policy (tolerances 10 and 50 cm^2), and as
+Methods: facemorph's default policy (and the same model fitted with signed weights, generated shapes
+down to -1: an analysis fit, not an animation one), the paper's policy (tolerances 10 and 50 cm^2), and as
 references the PCA bound (an offline SVD of the training frames with as many shapes as the method
 kept, fitted unbounded to the held-out frames) and, where known, the oracle. Figures: shapes kept,
 held-out RMS median (mm, against the clean truth where there is one), its ratio to the PCA bound with
@@ -53,6 +54,10 @@ NOISE_CM = 0.05
 IDENTITY_CM = 0.3
 IDENTITY_SCALE_CM = 4.0
 SPARSE_SHAPES = 35
+#: The signed fit's lower bound for generated shapes (fit_sequence's reverse): a reference row that
+#: says how much of the gap to the PCA bound is the sign of its coefficients. From 1 to 3 the
+#: held-out figures are the same (2026-12-17).
+SIGNED_REVERSE = 1.0
 METHODS = {
     "default": GenerationSettings(),
     "default, fitted without the closed-lip term": GenerationSettings(lip_fit=0.0),
@@ -121,7 +126,10 @@ def clip_sets(data: Path) -> dict[str, dict]:
     return out
 
 
-def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSettings | None) -> dict:
+def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSettings | None,
+             reverses: tuple[float, ...] = (0.0,)) -> list[dict]:
+    """One model generated from the training frames, fitted to the held-out ones once per value of
+    ``reverses`` (0: weights >= 0, as exported; above: a signed fit, ``fit_sequence``'s ``reverse``)."""
     noisy, clean = ds["noisy"], ds["clean"]
     split = 2 * len(noisy) // 3 if name.startswith("ict") else len(noisy) // 2
     train, test, test_clean = noisy[:split], noisy[split:], clean[split:]
@@ -129,14 +137,19 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
     model, _ = autogen(train, faces, settings=settings)
     online = (time.perf_counter() - t0) / split
     fit_settings = settings or GenerationSettings()
-    held = fit_sequence(model, test, lip_fit=fit_settings.lip_fit, overdrive=fit_settings.overdrive)
-    recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
-    e = rms_mm(recon, test_clean)
     k = model.n_shapes
     pca = np.median(rms_mm(pca_reconstruction(train, test, model.neutral, k), test_clean)) if k else np.nan
-    gap, closed = lip_gap_error_mm(recon, test_clean, ds["neutral"])
-    return {"shapes": k, "rms": float(np.median(e)), "pca": float(pca), "ratio": float(np.median(e) / pca) if k else
-            np.nan, "gap": gap, "closed": closed, "us": 1e6 * online}
+    rows = []
+    for reverse in reverses:
+        held = fit_sequence(model, test, lip_fit=fit_settings.lip_fit, overdrive=fit_settings.overdrive,
+                            reverse=reverse)
+        recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
+        e = rms_mm(recon, test_clean)
+        gap, closed = lip_gap_error_mm(recon, test_clean, ds["neutral"])
+        rows.append({"shapes": k, "rms": float(np.median(e)), "pca": float(pca),
+                     "ratio": float(np.median(e) / pca) if k else np.nan, "gap": gap, "closed": closed,
+                     "us": 1e6 * online})
+    return rows
 
 
 def oracle_row(name: str, ds: dict, faces: np.ndarray) -> dict:
@@ -208,8 +221,11 @@ def main(argv=None) -> int:
     rows = []
     for name, ds in sets.items():
         for method, settings in METHODS.items():
-            r = evaluate(name, ds, faces, settings)
-            rows.append({"data": name, "method": method, **r})
+            reverses = (0.0, SIGNED_REVERSE) if method == "default" else (0.0,)
+            plain, *signed = evaluate(name, ds, faces, settings, reverses)
+            rows.append({"data": name, "method": method, **plain})
+            for r in signed:  # the same model
+                rows.append({"data": name, "method": f"default, signed fit (weights down to -{SIGNED_REVERSE:g})", **r})
         if ds["oracle"] is not None:
             rows.append({"data": name, "method": "oracle: the true rig, bounded fit", **oracle_row(name, ds, faces)})
         print(f"{name} done", file=sys.stderr)

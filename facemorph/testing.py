@@ -92,11 +92,13 @@ def assert_meshes_close(actual: NDArray[np.floating], expected: NDArray[np.float
 
 
 def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = None, name: str = "weights",
-                         upper: float | NDArray[np.floating] = 1.0) -> None:
-    """Assert the library's rules for (T, k) weights: every finite weight in [0, ``upper``] (up to
-    1e-9; ``upper`` a number or (k,) per shape: a finished model's fit lets generated shapes go to
-    its overdrive, ``GenerationSettings.overdrive``), NaN only as whole rows (frames without a
-    face), and ``n_shapes`` columns when given."""
+                         upper: float | NDArray[np.floating] = 1.0,
+                         lower: float | NDArray[np.floating] = 0.0) -> None:
+    """Assert the library's rules for (T, k) weights: every finite weight in [``lower``, ``upper``]
+    (up to 1e-9; ``upper`` a number or (k,) per shape: a finished model's fit lets generated shapes go
+    to its overdrive, ``GenerationSettings.overdrive``; ``lower`` 0 but in a signed fit,
+    ``fit_sequence``'s ``reverse``), NaN only as whole rows (frames without a face), and
+    ``n_shapes`` columns when given."""
     w = np.asarray(weights, np.float64)
     problems = []
     if w.ndim != 2:
@@ -111,10 +113,11 @@ def assert_weights_valid(weights: NDArray[np.floating], n_shapes: int | None = N
         problems.append(f"{int(np.isinf(w).sum())} infinite values")
     tol = WEIGHT_BOX_TOL
     hi = np.broadcast_to(np.asarray(upper, np.float64), w.shape[1:])
+    lo = np.broadcast_to(np.asarray(lower, np.float64), w.shape[1:])
     with np.errstate(invalid="ignore"):
-        out = np.isfinite(w) & ((w < -tol) | (w > hi + tol))
+        out = np.isfinite(w) & ((w < lo - tol) | (w > hi + tol))
     if out.any():
-        box = "[0, 1]" if np.all(hi == 1.0) else "[0, upper]"
+        box = ("[0, 1]" if np.all(hi == 1.0) else "[0, upper]") if not np.any(lo) else "[lower, upper]"
         bad = ", ".join(f"[{r}, {c}] = {w[r, c]:.4g}" for r, c in np.argwhere(out)[:5])
         problems.append(f"outside {box}: {bad}")
     record(f"{name}.frames", len(w))

@@ -15,6 +15,7 @@ from facemorph.blendshapes.solver import solve_box_qp
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import rms_mm
 from facemorph.synthetic import expression_fields, synthetic_performance
+from facemorph.testing import assert_weights_valid
 
 #: Exact recovery of noise-free combinations: far below any mesh-metric tolerance (cm).
 EXACT_CM = 1e-8
@@ -68,16 +69,18 @@ def test_bounds_always_hold_and_match_lsq_linear():
         a = rng.normal(size=(int(rng.integers(k, 60)), k))
         b = rng.normal(size=len(a)) * 3
         ridge = float(rng.choice([0.0, 0.1]))
-        # every third trial, per-shape upper bounds (a finished model's overdrive)
+        # every third trial, per-shape upper bounds (a finished model's overdrive); every fourth,
+        # per-shape lower bounds below 0 (a signed fit, fit_sequence's reverse)
         hi = np.where(rng.random(k) < 0.5, 1.0, rng.uniform(1.0, 3.0, k)) if trial % 3 == 0 else np.ones(k)
+        lo = np.where(rng.random(k) < 0.5, 0.0, -rng.uniform(0.1, 2.0, k)) if trial % 4 == 0 else np.zeros(k)
         h, c = a.T @ a + ridge * np.eye(k), a.T @ b
         aug = np.vstack([a, np.sqrt(ridge) * np.eye(k)]) if ridge else a
-        ref = lsq_linear(aug, np.concatenate([b, np.zeros(k)]) if ridge else b, bounds=(np.zeros(k), hi),
+        ref = lsq_linear(aug, np.concatenate([b, np.zeros(k)]) if ridge else b, bounds=(lo, hi),
                          method="bvls", tol=1e-12).x
-        qp = BoxQP(h, hi=hi)  # the compiled kernel, one frame and a batch
-        for x in (solve_box_qp(h, c, 0.0, hi, x0=rng.uniform(0, 1, k) if trial % 2 else None), qp.solve(c),
+        qp = BoxQP(h, lo=lo, hi=hi)  # the compiled kernel, one frame and a batch
+        for x in (solve_box_qp(h, c, lo, hi, x0=rng.uniform(0, 1, k) if trial % 2 else None), qp.solve(c),
                   *qp.solve_many(np.stack([c, c]), chain=False)):
-            assert x.min() >= 0 and np.all(x <= hi)
+            assert np.all(x >= lo) and np.all(x <= hi)
             assert np.abs(x - ref).max() < 1e-9
 
 
@@ -159,6 +162,41 @@ def test_overdrive_is_only_in_the_finished_models_fit(face):
     assert np.array_equal(gen.solver.upper, [1.0, 1.0])  # growth and refinement: weight 1 is the extreme
     assert np.array_equal(gen.output_solver().upper, [2.0, 1.0])
     assert np.array_equal(AutoGenerator(model, GenerationSettings(overdrive=1.0)).output_solver().upper, [1.0, 1.0])
+
+
+def test_signed_fit_runs_generated_shapes_backwards_and_keeps_the_rig_at_zero_or_more(face):
+    model = _rig_and_corrective(face)
+    frames = model.evaluate(np.array([[-0.7, -0.5], [0.5, 0.4], [-2.0, 0.2]]))
+    signed = fit_sequence(model, frames, l2=0.0, lip_fit=0.0, reverse=1.0)
+    w = signed.weights.astype(np.float64)
+    # the corrective follows the frame below 0 down to its bound, -1; the rig's jawOpen stops at 0
+    assert np.abs(w[0] - [-0.7, 0.0]).max() < 1e-4 and np.abs(w[1] - [0.5, 0.4]).max() < 1e-4
+    assert abs(w[2, 0] + 1.0) < 1e-6 and abs(w[2, 1] - 0.2) < 1e-4
+    assert np.array_equal(signed.lower, [-1.0, 0.0])
+    assert_weights_valid(w, 2, upper=signed.upper, lower=signed.lower)
+    with pytest.raises(AssertionError, match=r"outside \[0, upper\]"):
+        assert_weights_valid(w, 2, upper=signed.upper)
+    plain = fit_sequence(model, frames, l2=0.0, lip_fit=0.0)
+    assert plain.weights.min() >= 0 and np.array_equal(plain.lower, [0.0, 0.0])
+    a = model.effective_deltas().reshape(2, -1).T
+    for f, x in zip(frames, w, strict=True):
+        ref = lsq_linear(a, (f - model.neutral).reshape(-1), bounds=([-1.0, 0.0], [3.0, 1.0]), method="bvls",
+                         tol=1e-12).x
+        assert np.abs(x - ref).max() < 1e-6
+
+
+@pytest.mark.parametrize("bad", [-0.5, np.nan, np.inf])
+def test_bad_reverse_is_refused(face, bad):
+    model = _rig_and_corrective(face)
+    with pytest.raises(ValueError, match="reverse: expected finite >= 0"):
+        fit_sequence(model, model.evaluate(np.zeros((1, 2))), reverse=bad)
+
+
+@pytest.mark.parametrize("lower, match", [(0.1, r"finite and <= 0"), (np.nan, r"finite and <= 0"),
+                                          ([0.0, -1.0], r"expected a number or \(7,\) values")])
+def test_bad_lower_bounds_are_refused(field_model, lower, match):
+    with pytest.raises(ValueError, match="^lower: .*" + match):
+        BoundedSolver(field_model, lower=lower)
 
 
 @pytest.mark.parametrize("bad", [0.5, np.nan, np.inf, -1.0])

@@ -1,6 +1,6 @@
 """Block principal pivoting for box-constrained QPs, compiled with numba.
 
-Solves ``min 1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi`` exactly (``hi`` per variable), for H
+Solves ``min 1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi`` exactly (both per variable), for H
 symmetric positive definite (Judice and Pires 1994; the algorithm of :func:`facemorph.blendshapes.solver.solve_box_qp`):
 each variable is free, at ``lo`` or at ``hi``; the free system is solved by Cholesky, then every
 infeasible variable (a free one out of the box, a bound one whose multiplier has the wrong sign) moves
@@ -61,7 +61,7 @@ def _cholesky_solve(h, idx, nf, rhs, chol, out, reuse):  # pragma: no cover - co
 
 @numba.njit(cache=True, nogil=True)
 def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: no cover - compiled
-    """One box QP, ``lo`` a scalar and ``hi`` (k,) per variable. ``state`` (k,) int8 in/out: the warm
+    """One box QP, ``lo`` and ``hi`` (k,) per variable. ``state`` (k,) int8 in/out: the warm
     start and the final pattern (0 free, -1 at lo, +1 at hi). ``x`` (k,) out. ``work`` (4, k)
     float64, ``iwork`` (k,) int64 and ``chol`` (k, k) float64 scratch;
     ``last_free`` (k + 1,) int64 in/out: the free set whose factor ``chol`` holds ([0] = its size,
@@ -91,7 +91,7 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
                 nf += 1
                 x[i] = 0.0
             elif state[i] < 0:
-                x[i] = lo
+                x[i] = lo[i]
             else:
                 x[i] = hi[i]
         if nf:
@@ -123,7 +123,7 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
                 s += h[i, j] * x[j]
             g[i] = s
             if state[i] == 0:
-                b = x[i] < lo - tol or x[i] > hi[i] + tol
+                b = x[i] < lo[i] - tol or x[i] > hi[i] + tol
             elif state[i] < 0:
                 b = s < -tol
             else:
@@ -143,11 +143,11 @@ def bpp_solve(h, c, lo, hi, state, x, work, iwork, chol, last_free):  # pragma: 
             if bad[i] == 0.0 or (tries <= 0 and i != last_bad):  # Murty's rule: only the last one moves
                 continue
             if state[i] == 0:
-                state[i] = -1 if x[i] < lo else 1
+                state[i] = -1 if x[i] < lo[i] else 1
             else:
                 state[i] = 0
     for i in range(k):
-        x[i] = min(max(x[i], lo), hi[i])
+        x[i] = min(max(x[i], lo[i]), hi[i])
     return rounds
 
 
@@ -170,13 +170,14 @@ class BoxQP:
 
     ``solve(c, x0)`` gives the exact minimiser for one right-hand side, warm-started from the bound
     pattern of ``x0`` (default: the previous call's); ``solve_many(cs)`` solves (T, k) right-hand sides,
-    each warm-started from the one before. ``lo`` is a scalar, ``hi`` a scalar or (k,) per variable.
+    each warm-started from the one before. ``lo`` and ``hi`` are scalars or (k,) per variable.
     """
 
-    def __init__(self, h: NDArray[np.float64], lo: float = 0.0, hi: float | NDArray[np.floating] = 1.0) -> None:
+    def __init__(self, h: NDArray[np.float64], lo: float | NDArray[np.floating] = 0.0,
+                 hi: float | NDArray[np.floating] = 1.0) -> None:
         self.h = np.ascontiguousarray(h, np.float64)
         k = len(self.h)
-        self.lo = float(lo)
+        self.lo = np.ascontiguousarray(np.broadcast_to(np.asarray(lo, np.float64), (k,)))  # (k,) per variable
         self.hi = np.ascontiguousarray(np.broadcast_to(np.asarray(hi, np.float64), (k,)))  # (k,) per variable
         self.state = np.zeros(k, np.int8)
         self._work = np.zeros((4, k))
@@ -202,11 +203,12 @@ class BoxQP:
     def solve_many(self, cs: NDArray[np.floating], x0: NDArray[np.floating] | None = None,
                    chain: bool = True) -> NDArray[np.float64]:
         """(T, k) minimisers for (T, k) right-hand sides. ``chain``: each frame starts from the previous
-        frame's pattern (a coherent sequence); else every frame starts from ``x0``'s (default all at lo)."""
+        frame's pattern (a coherent sequence); else every frame starts from ``x0``'s (default x = 0's: at
+        lo where lo is 0, free where it is below)."""
         cs = np.ascontiguousarray(cs, np.float64)
         t, k = cs.shape
         xs = np.empty((t, k))
-        start = self.pattern(x0) if x0 is not None else (self.state if chain else np.full(k, -1, np.int8))
+        start = self.pattern(x0) if x0 is not None else (self.state if chain else self.pattern(np.zeros(k)))
         if chain:
             # one frame at a time so each takes the pattern the previous one ended with
             self.state[:] = start

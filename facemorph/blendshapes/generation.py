@@ -168,7 +168,8 @@ class SequenceFit:
     (a shape added later has weight 0 before it existed);
     ``valid`` (T,) bool: frames that were fitted (NaN frames are gaps, with NaN weights and errors);
     ``rms_mm``, ``max_mm``, ``sse_cm2`` (T,); ``group_rms_mm`` (T, g); ``added_at`` frame indices;
-    ``upper`` (k,) the weights' upper bounds in the fit (for ``facemorph.testing.assert_weights_valid``).
+    ``upper``, ``lower`` (k,) the weights' bounds in the fit (for ``facemorph.testing.assert_weights_valid``;
+    ``lower`` is 0 but in a signed fit, :func:`fit_sequence`'s ``reverse``).
     """
 
     weights: NDArray[np.float32]
@@ -179,6 +180,7 @@ class SequenceFit:
     group_rms_mm: NDArray[np.float64]
     added_at: list[int] = field(default_factory=list)
     upper: NDArray[np.float64] | None = None
+    lower: NDArray[np.float64] | None = None
 
     def summary(self) -> dict:
         ok = self.valid & np.isfinite(self.rms_mm)
@@ -245,9 +247,10 @@ class AutoGenerator:
     # --- shapes -----------------------------------------------------------------------------------
 
     def _make_solver(self, model: BlendshapeModel, vertex_weights, lip_weight: float = 0.0,
-                     overdrive: float = 1.0) -> BoundedSolver:
+                     overdrive: float = 1.0, reverse: float = 0.0) -> BoundedSolver:
         """A solver for ``model`` with the named shapes' pulls toward their targets; generated shapes'
-        weights bounded by ``overdrive``, named ones (pulled, driven, or the ARKit rig's) by 1."""
+        weights bounded by [-``reverse``, ``overdrive``], named ones (pulled, driven, or the ARKit
+        rig's) by [0, 1]."""
         eff = model.effective_deltas().reshape(model.n_shapes, 3 * model.n_vertices)
         diag = np.einsum("ij,ij->i", eff, eff)
         ridge = np.zeros(model.n_shapes)
@@ -261,16 +264,19 @@ class AutoGenerator:
         if rig is not None:
             named |= model.shape_group == rig
         return BoundedSolver(model, vertex_weights, l2=self.settings.l2, lt=self.settings.lt, shape_ridge=ridge,
-                             lip_weight=lip_weight, upper=np.where(named, 1.0, overdrive))
+                             lip_weight=lip_weight, upper=np.where(named, 1.0, overdrive),
+                             lower=np.where(named, 0.0, -reverse))
 
-    def output_solver(self) -> BoundedSolver:
+    def output_solver(self, reverse: float = 0.0) -> BoundedSolver:
         """The fit a finished model gives the frames (the take's final refit, :func:`fit_sequence`):
         the generation's, plus the closed-lip gap term (``settings.lip_fit``) and the generated
         shapes' overdrive (``settings.overdrive``). Growth and refinement fit without them: on closed
         lips the lip term trades some of the face's error for the gap, and shapes grown from that
         trade came out worse (benchmarks/blendshapes.py: W040 5 -> 7 shapes, 1.20x -> 1.24x the PCA
-        bound); in [0, 1] a shape's weight 1 stays the strongest the learning take showed."""
-        return self._make_solver(self.model, self.solver.mass, self.settings.lip_fit, self.settings.overdrive)
+        bound); in [0, 1] a shape's weight 1 stays the strongest the learning take showed.
+        ``reverse`` (>= 0): how far below 0 the generated shapes may go (:func:`fit_sequence`)."""
+        return self._make_solver(self.model, self.solver.mass, self.settings.lip_fit, self.settings.overdrive,
+                                 reverse)
 
     def named(self) -> NDArray[np.bool_]:
         """(k,) which shapes are named (template) shapes."""
@@ -700,6 +706,7 @@ class AutoGenerator:
             col = [names.index(n) for n in self.model.names]
             fit.weights = fit.weights[:, col]
             fit.upper = None if fit.upper is None else fit.upper[col]
+            fit.lower = None if fit.lower is None else fit.lower[col]
         return fit
 
 
@@ -724,7 +731,8 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
         if r is not None:
             w[i, :] = 0.0
             w[i, : len(r)] = r[:k]
-    return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at), gen.solver.upper.copy())
+    return SequenceFit(w, valid, rms, mx, sse, grp, list(gen.added_at), gen.solver.upper.copy(),
+                       gen.solver.lower.copy())
 
 
 def joined_group(model: BlendshapeModel) -> int | None:
@@ -803,13 +811,20 @@ def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDAr
 
 
 def fit_sequence(model: BlendshapeModel, frames: NDArray[np.float64], l2: float = 1e-4, lt: float = 0.0,
-                 lip_fit: float = LIP_FIT_WEIGHT, overdrive: float = OVERDRIVE) -> SequenceFit:
+                 lip_fit: float = LIP_FIT_WEIGHT, overdrive: float = OVERDRIVE, reverse: float = 0.0) -> SequenceFit:
     """Fit (T, n, 3) frames with the model frozen (``lip_fit``: the closed-lip gap term's weight;
-    ``overdrive``: the generated shapes' upper bound; :class:`GenerationSettings`)."""
+    ``overdrive``: the generated shapes' upper bound; :class:`GenerationSettings`).
+
+    ``reverse`` (>= 0, default 0): a signed fit, the generated shapes' weights down to -``reverse``
+    (a shape's motion run backwards; named shapes stay >= 0). It is an analysis fit, not an animation
+    one: exports and the live path keep weights >= 0. benchmarks/blendshapes.py measures what the
+    sign is worth against the PCA bound, whose coefficients are signed."""
     frames = np.asarray(frames, np.float64)
     if frames.ndim != 3 or frames.shape[1:] != (model.n_vertices, 3):
         raise ValueError(f"frames: expected (T, {model.n_vertices}, 3) to match the model, got {frames.shape}")
+    if not (np.isfinite(reverse) and reverse >= 0):
+        raise ValueError(f"reverse: expected finite >= 0 (0: weights >= 0), got {reverse}")
     gen = AutoGenerator(model, GenerationSettings(l2=l2, lt=lt, smoothing=0.0, lip_fit=lip_fit, overdrive=overdrive))
     gen.generate = False
-    gen.solver = gen.output_solver()
+    gen.solver = gen.output_solver(reverse)
     return _collect(gen, frames, grow=False)

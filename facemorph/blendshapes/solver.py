@@ -49,7 +49,7 @@ class FitResult:
 
     Attributes
     ----------
-    weights : (k,) float64 in [0, upper] (the solver's bounds)
+    weights : (k,) float64 in [lower, upper] (the solver's bounds)
     rms_mm : float
         Root mean square vertex error, mm.
     max_mm : float
@@ -117,11 +117,11 @@ class FactorCache:
         return dpotrs(c, rhs, lower=1)[0]
 
 
-def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0,
+def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float | NDArray[np.floating] = 0.0,
                  hi: float | NDArray[np.floating] = 1.0, x0: NDArray[np.float64] | None = None,
                  factors: FactorCache | None = None) -> NDArray[np.float64]:
     """Exact minimiser of ``1/2 x^T H x - c^T x`` subject to ``lo <= x <= hi``, H symmetric positive definite
-    (``lo`` a scalar, ``hi`` a scalar or (k,) per variable).
+    (``lo`` and ``hi`` scalars or (k,) per variable).
 
     Block principal pivoting (Judice and Pires 1994) on the KKT conditions: each variable is free, at
     ``lo`` or at ``hi``; solve the free system, then move *every* infeasible variable (a free one out
@@ -136,6 +136,7 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0
         return np.zeros(0)
     if factors is None:
         factors = FactorCache(h)
+    lo = np.broadcast_to(np.asarray(lo, np.float64), (k,))
     hi = np.broadcast_to(np.asarray(hi, np.float64), (k,))
     if x0 is None:
         state = np.zeros(k, np.int8)  # 0 free, -1 at lo, +1 at hi
@@ -149,7 +150,7 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float = 0.0
         free = state == 0
         at_lo, at_hi = state < 0, state > 0
         x[:] = 0.0
-        x[at_lo] = lo
+        x[at_lo] = lo[at_lo]
         x[at_hi] = hi[at_hi]
         if free.any():
             # bound variables' pull on the free ones: one matvec with the free entries at zero
@@ -197,11 +198,15 @@ class BoundedSolver:
         The weights' upper bounds: a scalar or (k,) per shape, each >= 1 (default 1: the box [0, 1]).
         Above 1 a shape may go past its extreme (a finished model's overdrive,
         :class:`facemorph.blendshapes.GenerationSettings`). Shapes added later get 1.
+    lower
+        The weights' lower bounds: a scalar or (k,) per shape, each <= 0 (default 0). Below 0 a shape
+        runs its motion backwards (a signed fit, :func:`facemorph.blendshapes.fit_sequence`'s
+        ``reverse``). Shapes added later get 0.
     """
 
     def __init__(self, model: BlendshapeModel, vertex_weights: ArrayLike | None = None,
                  l2: float = 0.0, lt: float = 0.0, shape_ridge: ArrayLike | None = None,
-                 lip_weight: float = 0.0, upper: ArrayLike | float = 1.0) -> None:
+                 lip_weight: float = 0.0, upper: ArrayLike | float = 1.0, lower: ArrayLike | float = 0.0) -> None:
         n = model.n_vertices
         m = np.ones(n) if vertex_weights is None else as_array("vertex_weights", vertex_weights, np.float64)
         if m.shape != (n,) or np.any(m < 0) or not np.any(m > 0):
@@ -218,7 +223,13 @@ class BoundedSolver:
         if u.shape != (model.n_shapes,) or not np.all(np.isfinite(u) & (u >= 1.0)):
             raise ValueError(f"upper: expected a number or ({model.n_shapes},) values, finite and >= 1, got "
                              f"shape {u.shape}, values {np.unique(u)[:4].tolist()}")
+        lo = as_array("lower", lower, np.float64)
+        lo = np.full(model.n_shapes, lo.item()) if np.ndim(lower) == 0 else lo.copy()
+        if lo.shape != (model.n_shapes,) or not np.all(np.isfinite(lo) & (lo <= 0.0)):
+            raise ValueError(f"lower: expected a number or ({model.n_shapes},) values, finite and <= 0, got "
+                             f"shape {lo.shape}, values {np.unique(lo)[:4].tolist()}")
         self.upper = u
+        self.lower = lo
         self.shape_ridge = r
         self.lip_weight = float(lip_weight)
         # the facing inner-lip pairs (upper, lower) and the gap at which a pair counts as closed
@@ -239,7 +250,7 @@ class BoundedSolver:
         self._gram = self._am @ eff.T
         self._d = self._lip_rows(eff)  # (k, 3p): each shape's change of the pairs' gap vectors
         self._h = self._make_hessian()
-        self._qp = BoxQP(self._h, hi=self.upper)
+        self._qp = BoxQP(self._h, lo=self.lower, hi=self.upper)
         self._qp_lip = self._make_lip_qp()
         self._qp_geometric: dict[bool, BoxQP] = {}  # without the per-shape pulls (fit_geometric), by lip term
         self.prev = np.zeros(model.n_shapes)
@@ -250,7 +261,9 @@ class BoundedSolver:
         return (d[:, self._lips[:, 0]] - d[:, self._lips[:, 1]]).reshape(len(deltas), 3 * len(self._lips))
 
     def _make_lip_qp(self) -> BoxQP | None:
-        return BoxQP(self._h + self.lip_weight * (self._d @ self._d.T), hi=self.upper) if len(self._lips) else None
+        if not len(self._lips):
+            return None
+        return BoxQP(self._h + self.lip_weight * (self._d @ self._d.T), lo=self.lower, hi=self.upper)
 
     def _lip_terms(self, frames: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
         """For (T, 3n) frames: which have closed lips (T,), and the lip term's part of c (T, k)
@@ -295,10 +308,11 @@ class BoundedSolver:
         self._gram = gram
         self.shape_ridge = np.concatenate([self.shape_ridge, np.zeros(len(new))])
         self.upper = np.concatenate([self.upper, np.ones(len(new))])
+        self.lower = np.concatenate([self.lower, np.zeros(len(new))])
         self._d = np.concatenate([self._d, self._lip_rows(new)])
         self._h = self._make_hessian()
         prev = self._prev
-        self._qp = BoxQP(self._h, hi=self.upper)
+        self._qp = BoxQP(self._h, lo=self.lower, hi=self.upper)
         self._qp_lip = self._make_lip_qp()
         self._qp_geometric = {}
         self.prev = np.concatenate([prev, np.zeros(len(new))])
@@ -414,7 +428,7 @@ class BoundedSolver:
         qp = self._qp_geometric.get(closed)
         if qp is None:
             base = self._qp_lip if closed else self._qp
-            qp = self._qp_geometric[closed] = BoxQP(base.h - np.diag(self.shape_ridge), hi=self.upper)
+            qp = self._qp_geometric[closed] = BoxQP(base.h - np.diag(self.shape_ridge), lo=self.lower, hi=self.upper)
         a = qp.solve(c)
         return self.report(f, a, (self._neutral + a @ self._a).reshape(-1, 3))
 
