@@ -119,7 +119,8 @@ def clip_sets(data: Path) -> dict[str, dict]:
     for clip in shared_clips(data):
         lm, _, _, size = clip_inputs(clip, None)
         stream = [(i / 30.0, lm[i]) for i in range(len(lm))]
-        s = capture_landmarks(stream, size, settings=CaptureSettings(rig="none", keep_landmarks=True))
+        s = capture_landmarks(stream, size, settings=CaptureSettings(rig="none", keep_landmarks=True,
+                                                                    relax_neutral=False))
         metric = s.metric[s.found].astype(np.float64)
         out[f"clip:{clip.stem.split('_level')[0]}"] = {"clean": metric, "noisy": metric, "neutral": s.model.neutral,
                                          "true_shapes": None, "oracle": None}

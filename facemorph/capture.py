@@ -29,7 +29,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -113,7 +113,9 @@ class CaptureSettings:
     #: how the template reaches the person: "deformation" (Sumner-Popovic) or "similarity"
     rig_transfer: str = "deformation"
     #: the rig's zero is a relaxed mouth: the lower-face expression that MediaPipe reads on the neutral
-    #: frames (a take that starts smiling) is taken out of the neutral (Capture._relaxed)
+    #: frames (a take that starts smiling) is taken out of the neutral (Capture._relaxed); without the
+    #: rig, the end of the take moves the neutral to the low end of the generated shapes' range
+    #: (GenerationSettings.rebase_neutral). False: the neutral stays as estimated
     relax_neutral: bool = True
     #: the fit's pull of the named shapes toward MediaPipe's scores, taken relative to the neutral
     #: (GenerationSettings.score_prior; 1: as strong as each shape's own geometry, the value that gave
@@ -132,7 +134,7 @@ class CaptureSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
                                   groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior,
                                   source=self.source, smoothing=self.smoothing, lip_fit=self.lip_fit,
-                                  overdrive=self.overdrive)
+                                  overdrive=self.overdrive, rebase_neutral=self.relax_neutral)
 
     def __post_init__(self) -> None:
         """Every value is checked here, before any model loads (messages name the field)."""
@@ -301,7 +303,6 @@ class Capture:
         would leave it no room for more. The eyes and brows keep the person's own rest: MediaPipe's
         readings of relaxed faces there differ by person (browDown 0.01-0.33, eyeSquint ~0.4 on the
         shared clips)."""
-        from dataclasses import replace
 
         from .landmarks.arkit import ARKIT_NAMES
 
@@ -329,7 +330,10 @@ class Capture:
 
             prior = template_prior(model, self.settings.rig_transfer)
         driven = tuple(n for n in EYE_LOOK_NAMES if n in prior)  # the gaze sets them, not the mesh
-        self.generator = AutoGenerator(model, self.settings.generation(), prior=prior, driven=driven)
+        settings = self.settings.generation()
+        if self._neutral_fixed is not None:  # a given neutral (a file, a resumed take, "set neutral now") stays
+            settings = replace(settings, rebase_neutral=False)
+        self.generator = AutoGenerator(model, settings, prior=prior, driven=driven)
         self.generator.generate = self.settings.generate
         w, h = self.image_size
         if w and h:

@@ -172,7 +172,8 @@ def cmd_autogen(args: argparse.Namespace) -> int:
         settings = GenerationSettings(policy=args.policy, threshold_mm=args.threshold,
                                       tolerance_sse=args.tolerance_sse, groups=args.groups,
                                       max_shapes=args.max_shapes, source=args.source, smoothing=args.smoothing,
-                                      lip_fit=args.lip_fit, overdrive=args.overdrive)
+                                      lip_fit=args.lip_fit, overdrive=args.overdrive,
+                                      rebase_neutral=not args.keep_neutral_expression)
     except ValueError as exc:
         raise _flag_error(exc) from None
     neutral_frames = _parse_slice(args.neutral_frames, "--neutral-frames")
@@ -762,8 +763,9 @@ def _add_capture_args(p: argparse.ArgumentParser) -> None:
                    help="pull of the named shapes toward MediaPipe's scores, relative to their geometry "
                         "(0: geometry alone)")
     g.add_argument("--keep-neutral-expression", action="store_true",
-                   help="keep the expression MediaPipe reads on the neutral frames (default: take a smile "
-                        "held at the start out of the neutral)")
+                   help="keep the neutral as the neutral frames give it (default: with the rig, take a smile "
+                        "held at the start out of it; without, move it at the end to the low end of the "
+                        "generated shapes' ranges)")
 
 
 def _add_capture_flags(p: argparse.ArgumentParser) -> None:
@@ -806,6 +808,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="MODEL.npz")
     _add_generation_args(p)
     p.add_argument("--neutral-frames", help="A:B: estimate the neutral from these frames (default all)")
+    p.add_argument("--keep-neutral-expression", action="store_true",
+                   help="keep the estimated neutral (default: move it at the end to the low end of the "
+                        "shapes' ranges, so no frame needs a weight below 0); a SEQ's own neutral is always kept")
     p.add_argument("--gaps", action="store_true", help="treat all-NaN frames as frames without a face")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.set_defaults(func=cmd_autogen)

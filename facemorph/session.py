@@ -16,7 +16,7 @@ key                    shape, dtype                meaning
 ``sse_cm2``            (T,) float64                the paper's sum of squared errors, cm^2
 ``group_rms_mm``       (T, g) float64              per vertex group, mm
 ``added_at``           (s,) int64                  frames at which shapes were added
-``neutral_frames``     (q,) int64                  frames averaged into the neutral
+``neutral_frames``     (q,) int64                  frames averaged into the neutral (before it is relaxed or re-based)
 ``settings``           () str                      JSON: capture and generation settings
 ``provenance``         () str                      JSON: input, facemorph version, model hashes, date
 ``image_size``         (2,) int64                  width, height in pixels

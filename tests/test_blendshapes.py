@@ -156,6 +156,53 @@ def test_overdrive_lets_generated_shapes_past_one_and_keeps_the_rig_in_the_box(f
     assert np.abs(over[0] - ref).max() < 1e-6
 
 
+def _one_shape_take(face, low: float):
+    """A model with one generated shape (the brows) on the true rest, and a take whose brows move
+    from ``low`` (below the rest, so the weight is negative there) to 1, evenly."""
+    d = expression_fields()["brow_raise"]
+    model = BlendshapeModel(neutral=face.vertices, faces=face.faces, group_weights=np.ones((1, 468)),
+                            group_names=["face"], deltas=d[None], names=["shape001_face"],
+                            shape_group=np.array([0]))
+    weights = np.linspace(low, 1.0, 101)
+    return model, face.vertices + weights[:, None, None] * d[None], weights
+
+
+def test_rebased_neutral_takes_the_negative_range_into_one_shape(face):
+    from facemorph.blendshapes.generation import REBASE_QUANTILE
+
+    model, frames, weights = _one_shape_take(face, -0.5)
+    gen = AutoGenerator(model, GenerationSettings(threshold_mm=1e3, l2=0.0))
+    for f in frames:
+        gen.step(f)
+    assert gen.model.n_shapes == 1 and gen._buffered == len(frames)
+    c = gen.rebase_neutral()
+    want = np.quantile(weights, REBASE_QUANTILE)  # the weights' 1% quantile (-0.485)
+    assert abs(c[0] - want) < 1e-6
+    d = model.deltas[0]
+    assert np.abs(gen.model.neutral - (face.vertices + want * d)).max() < 1e-9
+    assert np.abs(gen.model.deltas[0] - (1 - want) * d).max() < 1e-9
+    # every frame now fits with a weight >= 0, 1 still the strongest (a is (w - c) / (1 - c))
+    fit = fit_sequence(gen.model, frames, l2=0.0, lip_fit=0.0)
+    w = fit.weights[:, 0].astype(np.float64)
+    inside = weights >= want
+    assert np.abs(w[inside] - (weights[inside] - want) / (1 - want)).max() < 1e-5
+    assert w.min() >= 0 and abs(w.max() - 1.0) < 1e-5
+    assert np.abs(gen.rebase_neutral()).max() == 0.0  # done once: the low end is at 0 now
+
+
+def test_rebased_neutral_leaves_a_take_above_the_rest_and_a_given_neutral_alone(face):
+    model, frames, _ = _one_shape_take(face, 0.0)
+    gen = AutoGenerator(model, GenerationSettings(threshold_mm=1e3, l2=0.0))
+    for f in frames:
+        gen.step(f)
+    assert np.abs(gen.rebase_neutral()).max() == 0.0
+    assert np.array_equal(gen.model.neutral, face.vertices)
+    # autogen keeps a neutral it is given (the caller's zero)
+    _, frames, _ = _one_shape_take(face, -0.5)
+    given, _ = autogen(frames, face.faces, neutral=face.vertices)
+    assert np.array_equal(given.neutral, face.vertices)
+
+
 def test_overdrive_is_only_in_the_finished_models_fit(face):
     model = _rig_and_corrective(face)
     gen = AutoGenerator(model, GenerationSettings(overdrive=2.0))

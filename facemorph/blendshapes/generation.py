@@ -97,6 +97,22 @@ DRIVEN_REL = 1e3
 #: 1.19 / 1.19, d9 1.98 / 1.81 / 1.70 / 1.59 / 1.59, W040 1.20 / 1.13 / 1.13 / 1.13 / 1.13; the
 #: synthetic sets 0.97 -> 0.96 and 0.995 at every value.
 OVERDRIVE = 3.0
+#: The end of a take re-bases an estimated neutral (:meth:`AutoGenerator.rebase_neutral`): the
+#: remembered frames are fitted with the generated shapes' weights allowed down to -REBASE_REVERSE, and
+#: each shape whose REBASE_QUANTILE-quantile weight c is below -REBASE_MIN goes into the neutral at c
+#: (its delta lengthened by as much, so weight 1 stays the take's strongest). The neutral is estimated
+#: from the frames nearest their median (:func:`.neutral.estimate_neutral`), part way along motions
+#: that then run both ways from it, and a non-negative rig expresses one way only. It moves the
+#: neutral to the low end of each shape's range, which is not always a more relaxed face: on the clips
+#: 0.2-0.6 mm RMS, the inner lips 0.0-0.9 mm further apart. benchmarks/blendshapes.py (held-out RMS
+#: mm, x PCA bound, without -> with): d3 0.753 -> 0.739 (1.11 -> 1.06x), d9 1.239 -> 1.217 (1.44 ->
+#: 1.39x; lip gap 0.49 -> 0.35 mm), W040 0.581 -> 0.548 (1.13 -> 1.06x), ict-sparse 0.222 -> 0.220
+#: (0.99x), ict the same. Quantile 0 / 0.01 / 0.05: d3 1.056 / 1.058 / 1.072x, d9 1.377 / 1.389 /
+#: 1.411x, W040 1.046 / 1.065 / 1.069x, ict-sparse 0.997 / 0.990 / 0.990x; 0.01 stands against a stray
+#: frame. Refining the shapes again afterwards undid most of it on the clips (d3 1.13x).
+REBASE_QUANTILE = 0.01
+REBASE_REVERSE = 1.0
+REBASE_MIN = 0.01
 #: Time constant of the usage average, in frames (~10 s at 30 fps).
 USAGE_FRAMES = 300.0
 
@@ -118,6 +134,10 @@ class GenerationSettings:
     lip_fit: float = LIP_FIT_WEIGHT
     #: upper bound of the generated shapes' weights in the finished model's fit (OVERDRIVE; 1: none)
     overdrive: float = OVERDRIVE
+    #: at the end of a take, move an estimated neutral to the low end of the generated shapes' ranges,
+    #: so the frames need no weight below 0 (:meth:`AutoGenerator.rebase_neutral`; default policy,
+    #: models without named shapes)
+    rebase_neutral: bool = True
     novelty: float = 0.3
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
@@ -687,12 +707,47 @@ class AutoGenerator:
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
-        shapes that do not pay for themselves (default policy only). Pruning renumbers the shapes: the
-        frames are to be refitted after it."""
+        shapes that do not pay for themselves, then re-base the neutral (``settings.rebase_neutral``, a
+        model without named shapes; :meth:`rebase_neutral`); default policy only. Pruning renumbers the
+        shapes: the frames are to be refitted after it."""
         if self.settings.policy == "default" and self.settings.refine_every:
             self.refine(iterations)
             if prune:
                 self.pruned = self.prune()
+            if self.settings.rebase_neutral and not self.prior:
+                self.rebase_neutral()
+
+    def rebase_neutral(self) -> NDArray[np.float64]:
+        """Move the neutral to the low end of the generated shapes' ranges on the remembered frames.
+
+        The frames are fitted with the generated shapes' weights allowed below 0 (to
+        -:data:`REBASE_REVERSE`); a shape j whose low quantile there (:data:`REBASE_QUANTILE`), c_j, is
+        under -:data:`REBASE_MIN` goes into the neutral at c_j (B0 += c_j W_j D_j) and its delta
+        becomes (1 - c_j) D_j: the frames' weights map from [c_j, 1] onto [0, 1], so the motion either
+        side of the old neutral is one shape's range, and the fit needs no weight below 0. Named
+        shapes are left alone. The frames are to be refitted after it. Returns c (k,), 0 where nothing
+        moved."""
+        k = self.model.n_shapes
+        c = np.zeros(k)
+        if k == 0 or self._buffered < 2:
+            return c
+        x = self._buffer[: self._buffered]
+        signed = self._make_solver(self.model, self.solver.mass, reverse=REBASE_REVERSE)
+        a = signed.solve_many(x, chain=False, targets=self._buffer_target_rows())
+        c = np.minimum(np.quantile(a, REBASE_QUANTILE, axis=0), 0.0)
+        c[self.named() | (c > -REBASE_MIN)] = 0.0
+        if not c.any():
+            return c
+        model = self.model
+        neutral = model.neutral + np.einsum("k,knc->nc", c, model.effective_deltas())
+        prev = self.solver.prev
+        self._install(replace(model, neutral=neutral, deltas=model.deltas * (1.0 - c)[:, None, None]))
+        self.solver.prev = prev
+        moved = np.flatnonzero(c)
+        log.info("neutral re-based along %d generated shapes (%s), %.3g mm RMS", len(moved),
+                 ", ".join(f"{model.names[j]} {c[j]:.2f}" for j in moved[:8]) + (" ..." if len(moved) > 8 else ""),
+                 10.0 * float(np.sqrt(((neutral - model.neutral) ** 2).sum(axis=1).mean())))
+        return c
 
     def run(self, frames: NDArray[np.float64]) -> SequenceFit:
         """Step through (T, n, 3) frames (NaN frames are gaps), then :meth:`finish`.
@@ -794,7 +849,8 @@ def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDAr
     faces
         (m, 3) int64 triangles.
     neutral
-        (n, 3) cm; default estimated robustly from ``neutral_frames`` (default all frames).
+        (n, 3) cm; default estimated robustly from ``neutral_frames`` (default all frames), and then
+        re-based at the end (``settings.rebase_neutral``). A given neutral is kept as it is.
     """
     settings = settings or GenerationSettings()
     frames = np.asarray(frames, np.float64)
@@ -804,6 +860,8 @@ def autogen(frames: NDArray[np.float64], faces: NDArray[np.int64], neutral: NDAr
     faces = check_faces("faces", faces, n)
     if neutral is None:
         neutral, _ = estimate_neutral(frames, neutral_frames)
+    elif settings.rebase_neutral:  # the caller's neutral is the model's zero
+        settings = replace(settings, rebase_neutral=False)
     neutral = check_vertices("neutral", neutral, n)
     gen = AutoGenerator(initial_model(neutral, faces, settings.groups), settings)
     fit = gen.run(frames)
