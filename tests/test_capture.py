@@ -393,3 +393,25 @@ def test_export_textured_by_the_neutral_frame(demo_session, tmp_path):
     h, w = tex.shape[:2]
     nose = tex[int(uv[1, 1] * (h - 1)), int(uv[1, 0] * (w - 1))].astype(int)
     assert nose.sum() > 250 and nose[0] > nose[2]  # lit, warmer than blue
+
+
+def test_without_the_rig_an_estimated_neutral_is_rebased_and_a_given_one_kept(tmp_path):
+    from facemorph.blendshapes import fit_sequence
+    from facemorph.capture import capture_landmarks
+    from facemorph.synthetic import expression_fields, landmark_stream
+
+    def take(**kw) -> Session:
+        return capture_landmarks(landmark_stream(8.0, seed=5), (640, 480),
+                                 settings=CaptureSettings(rig="none", keep_landmarks=True, **kw))
+
+    rebased, kept = take(), take(relax_neutral=False)
+    assert not np.array_equal(rebased.model.neutral, kept.model.neutral)
+    assert np.array_equal(rebased.neutral_frames, kept.neutral_frames)  # the same estimate, moved at the end
+    # a signed fit of the take's own frames needs no weight far below 0 on the re-based neutral
+    frames = rebased.metric[rebased.found].astype(np.float64)
+    low = np.nanquantile(fit_sequence(rebased.model, frames, reverse=1.0).weights, 0.01, axis=0)
+    assert low.min() > -0.05, low
+    # a neutral from a file is the caller's: half an open jaw, which the take's frames go below
+    given = kept.model.neutral + 0.5 * expression_fields()["jaw_open"]
+    np.savez(tmp_path / "neutral.npz", neutral=given)
+    assert np.array_equal(take(neutral=str(tmp_path / "neutral.npz")).model.neutral, given)

@@ -231,3 +231,26 @@ def test_resume_of_a_finished_take_says_nothing_is_left(tmp_path, caplog):
     with caplog.at_level(logging.INFO):
         assert main(["capture", str(clip), "-o", str(path), "--resume"]) == 0
     assert any("nothing left to do" in r.message for r in caplog.records) and path.read_bytes() == before
+
+
+def test_autogen_keeps_the_estimated_neutral_when_asked(tmp_path, capsys):
+    from facemorph.blendshapes import BlendshapeModel
+    from facemorph.blendshapes.neutral import estimate_neutral
+    from facemorph.canonical import load_canonical_face
+    from facemorph.synthetic import expression_fields
+
+    face = load_canonical_face()
+    # the brows from half lowered to raised: the frames nearest the median sit part way
+    d = expression_fields()["brow_raise"]
+    frames = face.vertices + np.linspace(-0.5, 1.0, 120)[:, None, None] * d
+    seq = tmp_path / "seq.npz"
+    np.savez(seq, frames=frames, faces=face.faces)
+    for keep in (False, True):
+        out = tmp_path / f"m{keep}.npz"
+        assert main(["autogen", str(seq), "-o", str(out), *(["--keep-neutral-expression"] if keep else [])]) == 0
+        neutral = BlendshapeModel.load(out).neutral
+        if keep:
+            assert np.array_equal(neutral, estimate_neutral(frames)[0])
+        else:  # moved to one end of the brows' range
+            assert np.abs(neutral - estimate_neutral(frames)[0]).max() > 0.1 * np.abs(d).max()
+    capsys.readouterr()
