@@ -175,6 +175,17 @@ def solve_box_qp(h: NDArray[np.float64], c: NDArray[np.float64], lo: float | NDA
     return np.minimum(np.maximum(x, lo), hi)
 
 
+def _shape_bounds(name: str, value: ArrayLike | float, k: int, limit: float, side: str) -> NDArray[np.float64]:
+    """(k,) per-shape bounds from a number or (k,) values, each finite and ``side`` ``limit``."""
+    v = as_array(name, value, np.float64)
+    v = np.full(k, v.item()) if np.ndim(value) == 0 else v.copy()
+    ok = (v >= limit) if side == ">=" else (v <= limit)
+    if v.shape != (k,) or not np.all(np.isfinite(v) & ok):
+        raise ValueError(f"{name}: expected a number or ({k},) values, finite and {side} {limit:g}, got "
+                         f"shape {v.shape}, values {np.unique(v)[:4].tolist()}")
+    return v
+
+
 class BoundedSolver:
     """A factorised fitting problem for one model; fits frames fast and grows with the model.
 
@@ -218,18 +229,8 @@ class BoundedSolver:
             raise ValueError(f"shape_ridge: expected ({model.n_shapes},) finite >= 0, got shape {r.shape}")
         if not (np.isfinite(lip_weight) and lip_weight >= 0):
             raise ValueError(f"lip_weight: expected finite >= 0 (0: off), got {lip_weight}")
-        u = as_array("upper", upper, np.float64)
-        u = np.full(model.n_shapes, u.item()) if np.ndim(upper) == 0 else u.copy()
-        if u.shape != (model.n_shapes,) or not np.all(np.isfinite(u) & (u >= 1.0)):
-            raise ValueError(f"upper: expected a number or ({model.n_shapes},) values, finite and >= 1, got "
-                             f"shape {u.shape}, values {np.unique(u)[:4].tolist()}")
-        lo = as_array("lower", lower, np.float64)
-        lo = np.full(model.n_shapes, lo.item()) if np.ndim(lower) == 0 else lo.copy()
-        if lo.shape != (model.n_shapes,) or not np.all(np.isfinite(lo) & (lo <= 0.0)):
-            raise ValueError(f"lower: expected a number or ({model.n_shapes},) values, finite and <= 0, got "
-                             f"shape {lo.shape}, values {np.unique(lo)[:4].tolist()}")
-        self.upper = u
-        self.lower = lo
+        self.upper = _shape_bounds("upper", upper, model.n_shapes, 1.0, ">=")
+        self.lower = _shape_bounds("lower", lower, model.n_shapes, 0.0, "<=")
         self.shape_ridge = r
         self.lip_weight = float(lip_weight)
         # the facing inner-lip pairs (upper, lower) and the gap at which a pair counts as closed
