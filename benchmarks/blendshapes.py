@@ -19,9 +19,11 @@ Every method runs on every data set in the same run, and every table shows every
 Methods: facemorph's default policy (and the same model fitted with signed weights, generated shapes
 down to -1: an analysis fit, not an animation one), the paper's policy (tolerances 10 and 50 cm^2), and as
 references the PCA bound (an offline SVD of the training frames with as many shapes as the method
-kept, fitted unbounded to the held-out frames) and, where known, the oracle. Figures: shapes kept,
-held-out RMS median (mm, against the clean truth where there is one), its ratio to the PCA bound with
-the same number of shapes, the closed-lip gap error (mm), and the generation's cost per training frame
+kept, fitted unbounded to the held-out frames), the same with the default vertex groups apart (each
+group's own components, the strongest k of all: what shapes confined to the groups could reach without
+bounds) and, where known, the oracle. Figures: shapes kept,
+held-out RMS median (mm, against the clean truth where there is one), its ratios to the two PCA
+references with the same number of shapes, the closed-lip gap error (mm), and the generation's cost per training frame
 (the online pass and the end of the take's refinement and pruning, over the training frames).
 Then the bounded fit's cost per frame at k = 50 against scipy's lsq_linear, in the same run.
 
@@ -44,9 +46,10 @@ from benchmarks.common import shared_clips, shared_data, table, write_results
 from benchmarks.ict import canonical_correspondences, load_ict
 from benchmarks.landmarks import CACHE
 from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
+from facemorph.blendshapes.groups import resolve_groups
 from facemorph.blendshapes.regularise import LIP_FIT_WEIGHT
 from facemorph.canonical import load_canonical_face
-from facemorph.metrics import lip_gap_error_mm, pca_reconstruction, rms_mm
+from facemorph.metrics import group_pca_reconstruction, lip_gap_error_mm, pca_reconstruction, rms_mm
 from facemorph.synthetic import sparse_trajectories
 
 NOISE_CM = 0.05
@@ -127,6 +130,24 @@ def clip_sets(data: Path) -> dict[str, dict]:
     return out
 
 
+def group_labels(neutral: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n,) int: each vertex's strongest vertex group of the default settings (their soft weights' argmax)."""
+    _, weights = resolve_groups(GenerationSettings().groups, neutral, faces)
+    return np.argmax(weights, axis=0)
+
+
+def pca_bounds(train: np.ndarray, test: np.ndarray, test_clean: np.ndarray, neutral: np.ndarray,
+               faces: np.ndarray, k: int) -> tuple[float, float]:
+    """The held-out RMS medians (mm) of the PCA bound with ``k`` components, whole face and with the
+    default vertex groups apart (:func:`facemorph.metrics.group_pca_reconstruction`)."""
+    if not k:
+        return np.nan, np.nan
+    whole = np.median(rms_mm(pca_reconstruction(train, test, neutral, k), test_clean))
+    labels = group_labels(neutral, faces)
+    apart = np.median(rms_mm(group_pca_reconstruction(train, test, neutral, labels, k), test_clean))
+    return float(whole), float(apart)
+
+
 def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSettings | None,
              reverses: tuple[float, ...] = (0.0,)) -> list[dict]:
     """One model generated from the training frames, fitted to the held-out ones once per value of
@@ -139,7 +160,7 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
     online = (time.perf_counter() - t0) / split
     fit_settings = settings or GenerationSettings()
     k = model.n_shapes
-    pca = np.median(rms_mm(pca_reconstruction(train, test, model.neutral, k), test_clean)) if k else np.nan
+    pca, grouped = pca_bounds(train, test, test_clean, model.neutral, faces, k)
     rows = []
     for reverse in reverses:
         held = fit_sequence(model, test, lip_fit=fit_settings.lip_fit, overdrive=fit_settings.overdrive,
@@ -147,7 +168,7 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
         recon = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
         e = rms_mm(recon, test_clean)
         gap, closed = lip_gap_error_mm(recon, test_clean, ds["neutral"])
-        rows.append({"shapes": k, "rms": float(np.median(e)), "pca": float(pca),
+        rows.append({"shapes": k, "rms": float(np.median(e)), "pca": pca, "grouped": grouped,
                      "ratio": float(np.median(e) / pca) if k else np.nan, "gap": gap, "closed": closed,
                      "us": 1e6 * online})
     return rows
@@ -162,11 +183,10 @@ def oracle_row(name: str, ds: dict, faces: np.ndarray) -> dict:
     held = fit_sequence(model, ds["noisy"][split:])
     recon = model.evaluate(held.weights.astype(np.float64))
     e = rms_mm(recon, ds["clean"][split:])
-    pca = np.median(rms_mm(pca_reconstruction(ds["noisy"][:split], ds["noisy"][split:], neutral, k),
-                           ds["clean"][split:]))
+    pca, grouped = pca_bounds(ds["noisy"][:split], ds["noisy"][split:], ds["clean"][split:], neutral, faces, k)
     gap, closed = lip_gap_error_mm(recon, ds["clean"][split:], neutral)
-    return {"shapes": k, "rms": float(np.median(e)), "pca": float(pca), "ratio": float(np.median(e) / pca),
-            "gap": gap, "closed": closed, "us": None}
+    return {"shapes": k, "rms": float(np.median(e)), "pca": pca, "grouped": grouped,
+            "ratio": float(np.median(e) / pca), "gap": gap, "closed": closed, "us": None}
 
 
 def fit_speed(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray, frames: np.ndarray) -> dict:
@@ -236,7 +256,9 @@ def main(argv=None) -> int:
         out.append({"data": r["data"], "method": r["method"], "shapes": r["shapes"],
                     "shapes / true": "" if true is None else round(r["shapes"] / true, 2),
                     "held-out RMS median mm": round(r["rms"], 3), "PCA bound (same k) mm": round(r["pca"], 3),
-                    "x PCA bound": round(r["ratio"], 2), "lip gap err mm": round(r["gap"], 3),
+                    "x PCA bound": round(r["ratio"], 2),
+                    "PCA, groups apart (same k) mm": round(r["grouped"], 3),
+                    "x groups apart": round(r["rms"] / r["grouped"], 2), "lip gap err mm": round(r["gap"], 3),
                     "generation ms/frame": "" if r["us"] is None else round(r["us"] / 1000, 2)})
     print(table(out, list(out[0])))
     neutral, deltas, _ = ict_at_landmarks(data)

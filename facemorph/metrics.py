@@ -148,23 +148,64 @@ def mean_acceleration_mm(frames: NDArray[np.floating]) -> float:
     return float(10.0 * acc[ok].mean()) if ok.any() else float("nan")
 
 
-def pca_reconstruction(train: NDArray[np.floating], test: NDArray[np.floating], neutral: NDArray[np.floating],
-                       k: int) -> NDArray[np.float64]:
-    """``test`` (T, n, 3) cm projected on the first ``k`` principal components of ``train``'s
-    displacements from ``neutral`` (an unbounded linear model with ``k`` shapes, fitted offline to the
-    same data: the bound a blendshape model with ``k`` shapes is compared with)."""
+def _pca_inputs(train, test, neutral) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     tr = as_array("train", train, np.float64)
     te = as_array("test", test, np.float64)
     n0 = as_array("neutral", neutral, np.float64)
     if tr.ndim != 3 or te.ndim != 3 or tr.shape[1:] != te.shape[1:] or n0.shape != tr.shape[1:]:
         raise ValueError(f"train, test, neutral: expected (T, n, 3), (T', n, 3), (n, 3), got {tr.shape}, "
                          f"{te.shape}, {n0.shape}")
+    return tr, te, n0
+
+
+def pca_reconstruction(train: NDArray[np.floating], test: NDArray[np.floating], neutral: NDArray[np.floating],
+                       k: int) -> NDArray[np.float64]:
+    """``test`` (T, n, 3) cm projected on the first ``k`` principal components of ``train``'s
+    displacements from ``neutral`` (an unbounded linear model with ``k`` shapes, fitted offline to the
+    same data: the bound a blendshape model with ``k`` shapes is compared with)."""
+    tr, te, n0 = _pca_inputs(train, test, neutral)
     if not 1 <= k <= min(len(tr), tr.shape[1] * 3):
         raise ValueError(f"k: expected 1 to {min(len(tr), tr.shape[1] * 3)} components, got {k}")
     _, _, vt = np.linalg.svd((tr - n0).reshape(len(tr), -1), full_matrices=False)
     basis = vt[:k]
     coef = (te - n0).reshape(len(te), -1) @ basis.T
     return n0 + (coef @ basis).reshape(te.shape)
+
+
+def group_pca_reconstruction(train: NDArray[np.floating], test: NDArray[np.floating],
+                             neutral: NDArray[np.floating], labels: NDArray[np.integer],
+                             k: int) -> NDArray[np.float64]:
+    """:func:`pca_reconstruction` with the vertices split into groups that move apart: each group's
+    own principal components (of its vertices' displacements from ``neutral``), the ``k`` strongest
+    of all groups kept (the largest singular values over the groups' separate SVDs), each group's
+    part of ``test`` projected on its own.
+
+    The reference for a model whose shapes are confined to vertex groups (hard ones: ``labels`` (n,)
+    int, one group per vertex, e.g. the argmax of soft group weights): with the same ``k`` it is
+    what such a model could reach without bounds on its weights, as :func:`pca_reconstruction` is
+    for a model whose shapes may each move the whole face. Returns (T', n, 3) cm, as ``test``.
+    """
+    tr, te, n0 = _pca_inputs(train, test, neutral)
+    lab = np.asarray(labels)
+    if lab.shape != (tr.shape[1],) or not np.issubdtype(lab.dtype, np.integer):
+        raise ValueError(f"labels: expected ({tr.shape[1]},) integers (one group per vertex), got "
+                         f"{lab.shape} {lab.dtype}")
+    groups = [np.flatnonzero(lab == g) for g in np.unique(lab)]
+    most = sum(min(len(tr), 3 * len(idx)) for idx in groups)
+    if not 1 <= k <= most:
+        raise ValueError(f"k: expected 1 to {most} components, got {k}")
+    svds = [np.linalg.svd((tr[:, idx] - n0[idx]).reshape(len(tr), -1), full_matrices=False)[1:]
+            for idx in groups]
+    strength = np.concatenate([s for s, _ in svds])
+    owner = np.concatenate([np.full(len(s), g) for g, (s, _) in enumerate(svds)])
+    kept = np.bincount(owner[np.argsort(-strength, kind="stable")[:k]], minlength=len(groups))
+    out = np.repeat(n0[None], len(te), axis=0)
+    for idx, (_, vt), kg in zip(groups, svds, kept, strict=True):
+        if kg:
+            basis = vt[:kg]
+            coef = (te[:, idx] - n0[idx]).reshape(len(te), -1) @ basis.T
+            out[:, idx] += (coef @ basis).reshape(len(te), len(idx), 3)
+    return out
 
 
 def pca_bound_ratio(held_out_rms_mm: NDArray[np.floating] | float, train: NDArray[np.floating],

@@ -148,6 +148,32 @@ def test_pca_bound():
         metrics.pca_reconstruction(train, test, neutral, 0)
 
 
+def test_group_pca_bound():
+    rng = np.random.default_rng(1)
+    neutral = rng.normal(size=(20, 3))
+    labels = np.repeat([0, 1], 10)
+    whole = rng.normal(size=(20, 3))  # one motion of both groups together
+    train = neutral + rng.normal(size=(40, 1, 1)) * whole
+    test = neutral + rng.normal(size=(8, 1, 1)) * whole
+    assert np.allclose(metrics.pca_reconstruction(train, test, neutral, 1), test)
+    # the groups apart need one component each for it; with one, the weaker group stays at the neutral
+    one = metrics.group_pca_reconstruction(train, test, neutral, labels, 1)
+    weaker = 0 if np.linalg.norm(whole[:10]) < np.linalg.norm(whole[10:]) else 1
+    assert np.allclose(one[:, labels == weaker], neutral[labels == weaker])
+    assert np.allclose(one[:, labels != weaker], test[:, labels != weaker])
+    assert np.allclose(metrics.group_pca_reconstruction(train, test, neutral, labels, 2), test)
+    # a single group is the whole-face bound
+    noisy = train + rng.normal(0, 0.1, train.shape)
+    assert np.allclose(metrics.group_pca_reconstruction(noisy, test, neutral, np.zeros(20, np.int64), 3),
+                       metrics.pca_reconstruction(noisy, test, neutral, 3))
+    with pytest.raises(ValueError, match="labels: expected"):
+        metrics.group_pca_reconstruction(train, test, neutral, labels[:5], 1)
+    with pytest.raises(ValueError, match="k: expected 1 to 60"):
+        metrics.group_pca_reconstruction(train, test, neutral, labels, 61)
+    with pytest.raises(ValueError, match="train, test, neutral"):
+        metrics.group_pca_reconstruction(train, test[:, :5], neutral, labels, 1)
+
+
 def test_eye_aperture_error():
     face_lm = np.zeros((2, 478, 3))
     face_lm[:, 33], face_lm[:, 133], face_lm[:, 263], face_lm[:, 362] = [0, 0, 0], [10, 0, 0], [30, 0, 0], [20, 0, 0]
