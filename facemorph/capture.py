@@ -129,12 +129,16 @@ class CaptureSettings:
     lip_fit: float = GenerationSettings.lip_fit
     #: how far past 1 the finished model's generated shapes may go in that fit (GenerationSettings.overdrive)
     overdrive: float = GenerationSettings.overdrive
+    #: a residual over the threshold in several vertex groups grows one shape over them
+    #: (GenerationSettings.join_growth; without the rig), False: one per group, the paper's split
+    join_growth: bool = GenerationSettings.join_growth
 
     def generation(self) -> GenerationSettings:
         return GenerationSettings(policy=self.policy, threshold_mm=self.threshold_mm, tolerance_sse=self.tolerance_sse,
                                   groups=self.groups, max_shapes=self.max_shapes, score_prior=self.score_prior,
                                   source=self.source, smoothing=self.smoothing, lip_fit=self.lip_fit,
-                                  overdrive=self.overdrive, rebase_neutral=self.relax_neutral)
+                                  overdrive=self.overdrive, rebase_neutral=self.relax_neutral,
+                                  join_growth=self.join_growth)
 
     def __post_init__(self) -> None:
         """Every value is checked here, before any model loads (messages name the field)."""

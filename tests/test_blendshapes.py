@@ -352,7 +352,9 @@ def test_unseen_expression_adds_a_shape_seen_one_adds_none(face):
 
 def test_group_shape_moves_nothing_outside_its_weights(face):
     _names, weights = preset_groups("three")
-    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"), GenerationSettings(threshold_mm=0.5))
+    # the paper's split, one shape per group (the shape over several groups: test_a_motion_over_two_groups_...)
+    gen = AutoGenerator(initial_model(face.vertices, face.faces, "three"),
+                        GenerationSettings(threshold_mm=0.5, join_growth=False))
     fields = expression_fields()
     gen.step(face.vertices + fields["jaw_open"] + fields["brow_raise"], 0)
     assert gen.model.n_shapes >= 2
@@ -595,7 +597,7 @@ def test_parallel_shapes_are_merged_and_the_rest_kept(face):
 def test_shapes_that_move_together_across_groups_are_joined(face):
     """A jaw that the halves split into a left and a right shape, always at the same weight, becomes
     one shape in the joined group (the sum of the two effective deltas: the same motion); a brow of
-    the left half that moves on its own stays; growth never adds to the joined group."""
+    the left half that moves on its own stays; a motion of one half grows in that half."""
     from facemorph.blendshapes.generation import JOINED_GROUP
 
     fields = expression_fields()
@@ -624,6 +626,38 @@ def test_shapes_that_move_together_across_groups_are_joined(face):
     assert 2 not in gen._generation_groups()
     gen.step(face.vertices + 1.5 * fields["smile_left"], 0)  # a new motion grows in the halves only
     assert set(gen.model.shape_group[2:].tolist()) <= {0, 1} and gen.model.n_shapes > 2
+
+
+def test_a_motion_over_two_groups_grows_one_shape_confined_to_them(face):
+    """join_growth: a frame whose residual passes the threshold in two groups grows one shape in the
+    joined group, the residual weighted by those groups (zero where neither reaches); without it, one
+    shape per group (the paper's split). autogen's per-group errors widen with the new group."""
+    from facemorph.blendshapes.generation import JOINED_GROUP
+
+    fields = expression_fields()
+    frame = face.vertices + 1.5 * (fields["jaw_open"] + fields["brow_raise"])
+    base = initial_model(face.vertices, face.faces, "three")
+    probe = AutoGenerator(base, GenerationSettings())
+    _, signal = probe._missed(probe.solver.fit(frame), frame)
+    over = np.flatnonzero(signal > GenerationSettings().threshold_mm)
+    assert len(over) >= 2  # brows and mouth
+    gen = AutoGenerator(base, GenerationSettings())
+    gen.step(frame, 0)
+    m = gen.model
+    assert m.n_shapes == 1 and m.group_names == [*base.group_names, JOINED_GROUP]
+    assert m.shape_group[0] == len(base.group_names)
+    reach = base.group_weights[over].sum(axis=0)
+    moved = np.linalg.norm(m.effective_delta(0), axis=1)
+    assert np.all(moved[reach < 1e-12] < 1e-12) and moved.max() > 0.1
+    assert gen.solver.fit(frame).rms_mm < 0.5 * probe.solver.fit(frame).rms_mm
+    split = AutoGenerator(base, GenerationSettings(join_growth=False))
+    split.step(frame, 0)
+    assert sorted(split.model.shape_group.tolist()) == sorted(over.tolist())
+    assert split.model.group_names == base.group_names
+    frames = np.stack([face.vertices, face.vertices + 0.01 * fields["jaw_open"], frame, frame])
+    _, fit = autogen(frames, face.faces, neutral=face.vertices)
+    assert fit.group_rms_mm.shape == (4, len(base.group_names) + 1)
+    assert np.isnan(fit.group_rms_mm[:2, -1]).all() and np.isfinite(fit.group_rms_mm[2:]).all()
 
 
 def test_a_joined_shape_splits_into_its_groups_parts_for_matching(face):

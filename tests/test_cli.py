@@ -233,6 +233,29 @@ def test_resume_of_a_finished_take_says_nothing_is_left(tmp_path, caplog):
     assert any("nothing left to do" in r.message for r in caplog.records) and path.read_bytes() == before
 
 
+def test_split_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypatch):
+    """--split-growth (the paper's split, one shape per group: tests/test_blendshapes.py has the
+    behaviour) turns join_growth off for autogen and for a capture's settings; it is on by default."""
+    import facemorph.blendshapes as blendshapes
+    from facemorph.canonical import load_canonical_face
+    from facemorph.cli import _make_capture_settings, build_parser
+
+    face = load_canonical_face()
+    seq = tmp_path / "seq.npz"
+    np.savez(seq, frames=np.stack([face.vertices] * 3), faces=face.faces)
+    seen = []
+    real = blendshapes.autogen
+    monkeypatch.setattr(blendshapes, "autogen", lambda *a, **k: seen.append(a[3].join_growth) or real(*a, **k))
+    for flags in ([], ["--split-growth"]):
+        assert main(["autogen", str(seq), "-o", str(tmp_path / "m.npz"), *flags]) == 0
+    assert seen == [True, False]
+    capsys.readouterr()
+    parser = build_parser()
+    for flags, expected in (([], True), (["--split-growth"], False)):
+        settings = _make_capture_settings(parser.parse_args(["capture", "clip.mp4", "-o", "s.npz", *flags]))
+        assert settings.join_growth is expected and settings.generation().join_growth is expected
+
+
 def test_autogen_keeps_the_estimated_neutral_when_asked(tmp_path, capsys):
     from facemorph.blendshapes import BlendshapeModel
     from facemorph.blendshapes.neutral import estimate_neutral

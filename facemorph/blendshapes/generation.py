@@ -10,7 +10,9 @@ Policies
     left is the expression the basis misses, without the landmark noise. Only groups where that
     passes ``threshold_mm`` (RMS over the group) get a shape: the regularised residual, or the
     regularised full delta with ``source="delta"``, and only if it is novel: at least ``novelty`` of
-    its norm lies outside the span of the existing shapes.
+    its norm lies outside the span of the existing shapes. A residual that passes in two or more
+    groups at once is one motion over them: it grows one shape, confined to those groups, in the
+    joined group (``join_growth``; the rig's correctives stay per group).
     Frames whose error is implausibly large (``max_plausible_mm``: tracking failure, occlusion) never
     create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
     skipped when every shape is in use. At the end of a take (:meth:`AutoGenerator.finish`) the
@@ -138,6 +140,10 @@ class GenerationSettings:
     #: so the frames need no weight below 0 (:meth:`AutoGenerator.rebase_neutral`; default policy,
     #: models without named shapes)
     rebase_neutral: bool = True
+    #: a residual over the threshold in two or more vertex groups at once grows one shape over those
+    #: groups, in the joined group (:data:`JOINED_GROUP`), instead of one shape per group (the paper's
+    #: split); default policy, models without named shapes (the rig's correctives stay per group)
+    join_growth: bool = True
     novelty: float = 0.3
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
@@ -568,6 +574,15 @@ class AutoGenerator:
         if not len(over):
             return 0
         d = missed if s.source == "residual" else self._process(frame - self.model.neutral, frame)
+        if s.join_growth and len(over) >= 2 and not self.prior:
+            # one motion over several groups: one shape, confined to the groups it passed in (on the
+            # clips the face's motions span the groups; benchmarks/blendshapes.py, README: d9 1.39 ->
+            # 1.19x the PCA bound, d3 1.06 -> 1.05x, W040 the same, the synthetic sets +-2%)
+            eff = gw[over].sum(axis=0)[:, None] * d
+            if self._novelty(eff) < s.novelty or not self._make_room():
+                return 0
+            self.add_shape(eff, self._joined_group_index(), at=self._index)
+            return 1
         n = 0
         for g in over[np.argsort(-signal_mm[over])]:
             eff = gw[g][:, None] * d
@@ -687,13 +702,9 @@ class AutoGenerator:
     def _join_and_remove(self, joins: list[list[int]], drop: set[int]) -> None:
         """Replace each set in ``joins`` by one shape in the joined group (the sum of their effective
         deltas, so the model's motion is unchanged), and delete the shapes in ``drop``."""
-        model = self.model
         if joins:
-            g = joined_group(model)
-            if g is None:  # made on first use: weight 1 on every vertex
-                model = replace(model, group_weights=np.vstack([model.group_weights, np.ones((1, model.n_vertices))]),
-                                group_names=[*model.group_names, JOINED_GROUP])
-                g = len(model.group_names) - 1
+            g = self._joined_group_index()
+            model = self.model
             eff = model.effective_deltas()
             deltas, groups = model.deltas.copy(), model.shape_group.copy()
             for members in joins:
@@ -704,6 +715,16 @@ class AutoGenerator:
                      "; ".join(" + ".join(model.names[j] for j in c) for c in joins))
             self._install(replace(model, deltas=deltas, shape_group=groups))
         self.remove_shapes(sorted(drop | {j for c in joins for j in c[1:]}))
+
+    def _joined_group_index(self) -> int:
+        """The joined group's index (:data:`JOINED_GROUP`), made on first use: weight 1 on every vertex."""
+        g = joined_group(self.model)
+        if g is None:
+            model = self.model
+            self._install(replace(model, group_weights=np.vstack([model.group_weights, np.ones((1, model.n_vertices))]),
+                                  group_names=[*model.group_names, JOINED_GROUP]))
+            g = len(self.model.group_names) - 1
+        return g
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
@@ -770,7 +791,7 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
     g = len(gen.model.group_weights)
     rows: list[NDArray[np.float64] | None] = []
     rms, mx, sse = np.full(t, np.nan), np.full(t, np.nan), np.full(t, np.nan)
-    grp = np.full((t, g), np.nan)
+    grp = np.full((t, g), np.nan)  # widened if a group is made during the take (the joined group)
     valid = np.isfinite(frames).all(axis=(1, 2))
     gen.generate = grow and gen.generate
     for i in range(t):
@@ -779,6 +800,8 @@ def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> Seq
             continue
         res = gen.step(frames[i], i)
         rows.append(res.weights)
+        if len(res.group_rms_mm) > grp.shape[1]:
+            grp = np.hstack([grp, np.full((t, len(res.group_rms_mm) - grp.shape[1]), np.nan)])
         rms[i], mx[i], sse[i], grp[i] = res.rms_mm, res.max_mm, res.sse_cm2, res.group_rms_mm
     k = gen.model.n_shapes
     w = np.full((t, k), np.nan, np.float32)

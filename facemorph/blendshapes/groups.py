@@ -25,7 +25,7 @@ from ..tomlfile import read_toml
 
 PRESETS = ("none", "halves", "three", "five")
 #: The vertex group of shapes joined across groups (facemorph.blendshapes.generation.JOIN_COS): weight
-#: 1 on every vertex; growth never adds to it.
+#: 1 on every vertex; growth adds to it only a motion over several groups at once (join_growth).
 JOINED_GROUP = "joined"
 #: Group names the engine gives its own groups: the ARKit rig's (template.RIG_GROUP) and the joined
 #: shapes'. A groups file may not use them.
