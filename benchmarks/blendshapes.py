@@ -65,6 +65,7 @@ METHODS = {
     "default": GenerationSettings(),
     "default, fitted without the closed-lip term": GenerationSettings(lip_fit=0.0),
     "default, fitted in [0, 1] (no overdrive)": GenerationSettings(overdrive=1.0),
+    "default, growth across groups (--join-growth)": GenerationSettings(join_growth=True),
     "paper, tolerance 10 cm^2": GenerationSettings(policy="paper", tolerance_sse=10.0),
     "paper, tolerance 50 cm^2": GenerationSettings(policy="paper", tolerance_sse=50.0),
 }

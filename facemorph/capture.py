@@ -130,7 +130,7 @@ class CaptureSettings:
     #: how far past 1 the finished model's generated shapes may go in that fit (GenerationSettings.overdrive)
     overdrive: float = GenerationSettings.overdrive
     #: a residual over the threshold in several vertex groups grows one shape over them
-    #: (GenerationSettings.join_growth; without the rig), False: one per group, the paper's split
+    #: (GenerationSettings.join_growth; without the rig); False: one per group, the paper's split
     join_growth: bool = GenerationSettings.join_growth
 
     def generation(self) -> GenerationSettings:

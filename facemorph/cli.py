@@ -174,7 +174,7 @@ def cmd_autogen(args: argparse.Namespace) -> int:
                                       max_shapes=args.max_shapes, source=args.source, smoothing=args.smoothing,
                                       lip_fit=args.lip_fit, overdrive=args.overdrive,
                                       rebase_neutral=not args.keep_neutral_expression,
-                                      join_growth=not args.split_growth)
+                                      join_growth=args.join_growth)
     except ValueError as exc:
         raise _flag_error(exc) from None
     neutral_frames = _parse_slice(args.neutral_frames, "--neutral-frames")
@@ -220,7 +220,8 @@ FLAG_OF = {"threshold_mm": "--threshold", "tolerance_sse": "--tolerance-sse", "p
            "threads": "--threads", "orientation": "--orientation", "rotate": "--rotate", "mirror": "--mirror",
            "max_frames": "--max-frames", "stream": "--stream", "backend": "--backend", "rig": "--rig",
            "rig_transfer": "--rig-transfer", "score_prior": "--score-prior", "smoothing": "--smoothing",
-           "source": "--source", "lip_fit": "--lip-fit", "overdrive": "--overdrive"}
+           "source": "--source", "lip_fit": "--lip-fit", "overdrive": "--overdrive",
+           "join_growth": "--join-growth"}
 
 
 def _flag_error(exc: ValueError) -> UserError:
@@ -256,8 +257,6 @@ def _make_capture_settings(args: argparse.Namespace, base: dict[str, Any] | None
         values["filter"] = not args.no_filter
     if hasattr(args, "keep_neutral_expression"):
         values["relax_neutral"] = not args.keep_neutral_expression
-    if hasattr(args, "split_growth"):
-        values["join_growth"] = not args.split_growth
     return CaptureSettings(**values)
 
 
@@ -713,9 +712,9 @@ def _add_generation_args(p: argparse.ArgumentParser) -> None:
                    help="cap on the generated shapes (the correctives, with the rig)")
     p.add_argument("--source", choices=SOURCES, default=d.source, help="new shapes from the residual or full delta")
     p.add_argument("--smoothing", type=float, default=d.smoothing, help="Laplacian smoothing, cm^2 (0: off)")
-    p.add_argument("--split-growth", action="store_true",
-                   help="a residual over the threshold in several vertex groups grows one shape per group (the "
-                        "paper's split; default: one shape over those groups)")
+    p.add_argument("--join-growth", action="store_true",
+                   help="a residual over the threshold in several vertex groups at once grows one shape over "
+                        "those groups (default: one per group, the paper's split); without the rig")
     _add_output_fit_args(p)
 
 

@@ -630,8 +630,9 @@ def test_shapes_that_move_together_across_groups_are_joined(face):
 
 def test_a_motion_over_two_groups_grows_one_shape_confined_to_them(face):
     """join_growth: a frame whose residual passes the threshold in two groups grows one shape in the
-    joined group, the residual weighted by those groups (zero where neither reaches); without it, one
-    shape per group (the paper's split). autogen's per-group errors widen with the new group."""
+    joined group, the residual weighted by those groups (zero where neither reaches); without it (the
+    default), one shape per group (the paper's split). autogen's per-group errors widen with the new
+    group."""
     from facemorph.blendshapes.generation import JOINED_GROUP
 
     fields = expression_fields()
@@ -641,7 +642,7 @@ def test_a_motion_over_two_groups_grows_one_shape_confined_to_them(face):
     _, signal = probe._missed(probe.solver.fit(frame), frame)
     over = np.flatnonzero(signal > GenerationSettings().threshold_mm)
     assert len(over) >= 2  # brows and mouth
-    gen = AutoGenerator(base, GenerationSettings())
+    gen = AutoGenerator(base, GenerationSettings(join_growth=True))
     gen.step(frame, 0)
     m = gen.model
     assert m.n_shapes == 1 and m.group_names == [*base.group_names, JOINED_GROUP]
@@ -650,12 +651,12 @@ def test_a_motion_over_two_groups_grows_one_shape_confined_to_them(face):
     moved = np.linalg.norm(m.effective_delta(0), axis=1)
     assert np.all(moved[reach < 1e-12] < 1e-12) and moved.max() > 0.1
     assert gen.solver.fit(frame).rms_mm < 0.5 * probe.solver.fit(frame).rms_mm
-    split = AutoGenerator(base, GenerationSettings(join_growth=False))
+    split = AutoGenerator(base, GenerationSettings())  # the default
     split.step(frame, 0)
     assert sorted(split.model.shape_group.tolist()) == sorted(over.tolist())
     assert split.model.group_names == base.group_names
     frames = np.stack([face.vertices, face.vertices + 0.01 * fields["jaw_open"], frame, frame])
-    _, fit = autogen(frames, face.faces, neutral=face.vertices)
+    _, fit = autogen(frames, face.faces, neutral=face.vertices, settings=GenerationSettings(join_growth=True))
     assert fit.group_rms_mm.shape == (4, len(base.group_names) + 1)
     assert np.isnan(fit.group_rms_mm[:2, -1]).all() and np.isfinite(fit.group_rms_mm[2:]).all()
 

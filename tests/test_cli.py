@@ -233,9 +233,9 @@ def test_resume_of_a_finished_take_says_nothing_is_left(tmp_path, caplog):
     assert any("nothing left to do" in r.message for r in caplog.records) and path.read_bytes() == before
 
 
-def test_split_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypatch):
-    """--split-growth (the paper's split, one shape per group: tests/test_blendshapes.py has the
-    behaviour) turns join_growth off for autogen and for a capture's settings; it is on by default."""
+def test_join_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypatch):
+    """--join-growth (one shape over the groups a motion passes in; tests/test_blendshapes.py has the
+    behaviour) turns join_growth on for autogen and for a capture's settings; off by default."""
     import facemorph.blendshapes as blendshapes
     from facemorph.canonical import load_canonical_face
     from facemorph.cli import _make_capture_settings, build_parser
@@ -246,12 +246,12 @@ def test_split_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypa
     seen = []
     real = blendshapes.autogen
     monkeypatch.setattr(blendshapes, "autogen", lambda *a, **k: seen.append(a[3].join_growth) or real(*a, **k))
-    for flags in ([], ["--split-growth"]):
+    for flags in ([], ["--join-growth"]):
         assert main(["autogen", str(seq), "-o", str(tmp_path / "m.npz"), *flags]) == 0
-    assert seen == [True, False]
+    assert seen == [False, True]
     capsys.readouterr()
     parser = build_parser()
-    for flags, expected in (([], True), (["--split-growth"], False)):
+    for flags, expected in (([], False), (["--join-growth"], True)):
         settings = _make_capture_settings(parser.parse_args(["capture", "clip.mp4", "-o", "s.npz", *flags]))
         assert settings.join_growth is expected and settings.generation().join_growth is expected
 

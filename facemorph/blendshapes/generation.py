@@ -10,9 +10,9 @@ Policies
     left is the expression the basis misses, without the landmark noise. Only groups where that
     passes ``threshold_mm`` (RMS over the group) get a shape: the regularised residual, or the
     regularised full delta with ``source="delta"``, and only if it is novel: at least ``novelty`` of
-    its norm lies outside the span of the existing shapes. A residual that passes in two or more
-    groups at once is one motion over them: it grows one shape, confined to those groups, in the
-    joined group (``join_growth``; the rig's correctives stay per group).
+    its norm lies outside the span of the existing shapes. With ``join_growth``, a residual that
+    passes in two or more groups at once is one motion over them: it grows one shape, confined to
+    those groups, in the joined group (the rig's correctives stay per group).
     Frames whose error is implausibly large (``max_plausible_mm``: tracking failure, occlusion) never
     create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
     skipped when every shape is in use. At the end of a take (:meth:`AutoGenerator.finish`) the
@@ -142,8 +142,9 @@ class GenerationSettings:
     rebase_neutral: bool = True
     #: a residual over the threshold in two or more vertex groups at once grows one shape over those
     #: groups, in the joined group (:data:`JOINED_GROUP`), instead of one shape per group (the paper's
-    #: split); default policy, models without named shapes (the rig's correctives stay per group)
-    join_growth: bool = True
+    #: split); default policy, models without named shapes (the rig's correctives stay per group).
+    #: Off by default: benchmarks/blendshapes.py, README "Growth across groups"
+    join_growth: bool = False
     novelty: float = 0.3
     max_plausible_mm: float = 15.0
     l2: float = 1e-4
@@ -575,9 +576,7 @@ class AutoGenerator:
             return 0
         d = missed if s.source == "residual" else self._process(frame - self.model.neutral, frame)
         if s.join_growth and len(over) >= 2 and not self.prior:
-            # one motion over several groups: one shape, confined to the groups it passed in (on the
-            # clips the face's motions span the groups; benchmarks/blendshapes.py, README: d9 1.39 ->
-            # 1.19x the PCA bound, d3 1.06 -> 1.05x, W040 the same, the synthetic sets +-2%)
+            # one motion over several groups: one shape, confined to the groups it passed in
             eff = gw[over].sum(axis=0)[:, None] * d
             if self._novelty(eff) < s.novelty or not self._make_room():
                 return 0
