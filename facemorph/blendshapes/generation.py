@@ -53,9 +53,12 @@ FINAL_REFINE_ITERATIONS = 6
 #: least-squares increase, the other shapes compensating); describing it costs (p / 2) log T nats for
 #: its p = 3n coordinates over T frames, which is p sigma^2 log T in squared error, sigma^2 the
 #: residual's variance per coordinate (the noise). A shape is kept when dSSE_j >= MDL_KEEP * cost.
-#: benchmarks/blendshapes.py: 1.0 removes 2-5 of 43-60 shapes that explained noise, at the same held-out
-#: RMS (+-1%); 2.0 removes a third of them and costs 2-3% RMS on ICT.
-MDL_KEEP = 1.0
+#: benchmarks/blendshapes.py, two draws of the synthetic sets (--seed 0 / 1; shapes for the true 53 and
+#: 35, x PCA bound): at 1.0 ict 58 / 58 (0.955 / 0.890x), ict-sparse 39 / 54 (0.990 / 0.955x: 1.54x the
+#: true count on seed 1); at 1.5 ict 50 / 50 (0.974 / 0.906x), ict-sparse 30 / 45 (0.992 / 0.972x, at
+#: most 1.29x the count); at 2.0 ict 39 (1.035x) and ict-sparse 28 (1.016x) on seed 0, over the bound.
+#: The clips' counts do not move (growth sets them there).
+MDL_KEEP = 1.5
 #: Pruning rounds at the end of a take: each removes the weaker half of the shapes under MDL_KEEP
 #: (removing one changes what the others are worth) and refines the rest MDL_REFINE times.
 MDL_ROUNDS = 8
