@@ -27,7 +27,10 @@ references with the same number of shapes, the closed-lip gap error (mm), and th
 (the online pass and the end of the take's refinement and pruning, over the training frames).
 Then the bounded fit's cost per frame at k = 50 against scipy's lsq_linear, in the same run.
 
-Usage: python benchmarks/blendshapes.py [--seed 0] [--no-clips]
+Each synthetic set is drawn once per seed (``--seeds``, default 0, 1 and 2: the figures move from
+draw to draw by more than the goals' margins, so every table shows every draw).
+
+Usage: python benchmarks/blendshapes.py [--seeds 0,1,2] [--no-clips]
 """
 
 from __future__ import annotations
@@ -229,15 +232,25 @@ def fit_speed(neutral: np.ndarray, deltas: np.ndarray, faces: np.ndarray, frames
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", default="0,1,2",
+                        help="draws of the synthetic sets, comma-separated (seed 0's are named ict and "
+                             "ict-sparse, the others' 'ict seed S')")
     parser.add_argument("--no-clips", action="store_true", help="the synthetic sets only")
     args = parser.parse_args(argv)
     data = shared_data()
     if data is None:
         print("skipped: ../shared/data is absent (set FACEMORPH_SHARED to its path)")
         return 0
+    try:
+        seeds = [int(t) for t in args.seeds.split(",")]
+    except ValueError:
+        parser.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
     faces = load_canonical_face().faces
-    sets = synthetic_sets(data, args.seed)
+    sets = {}
+    for seed in seeds:
+        tag = "" if seed == 0 else f" seed {seed}"
+        sets.update({f"{name}{tag}": ds for name, ds in synthetic_sets(data, seed).items()})
+    first_ict = next(name for name in sets if name.startswith("ict") and not name.startswith("ict-sparse"))
     if not args.no_clips:
         sets.update(clip_sets(data))
     rows = []
@@ -263,12 +276,12 @@ def main(argv=None) -> int:
                     "generation ms/frame": "" if r["us"] is None else round(r["us"] / 1000, 2)})
     print(table(out, list(out[0])))
     neutral, deltas, _ = ict_at_landmarks(data)
-    speed = fit_speed(neutral, deltas, faces, sets["ict"]["noisy"][1000:1300])
+    speed = fit_speed(neutral, deltas, faces, sets[first_ict]["noisy"][1000:1300])
     print(f"\nfit at k=50, n=468, one core: {speed['us']:.1f} us/frame (best of 3; all frames at once "
           f"{speed['batch_us']:.1f}, with the closed-lip term {speed['lip_batch_us']:.1f}); scipy lsq_linear (BVLS) "
           f"{speed['lsq_us']:.0f} us/frame ({speed['lsq_us'] / speed['us']:.0f}x slower); largest weight "
           f"difference {speed['max_weight_diff']:.1e}")
-    path = write_results("blendshapes", {"rows": out, "fit": speed, "seed": args.seed,
+    path = write_results("blendshapes", {"rows": out, "fit": speed, "seeds": seeds,
                                          "noise_mm_per_coordinate": NOISE_CM * 10})
     print(f"wrote {path}")
     return 0

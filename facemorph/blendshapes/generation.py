@@ -53,11 +53,11 @@ FINAL_REFINE_ITERATIONS = 6
 #: least-squares increase, the other shapes compensating); describing it costs (p / 2) log T nats for
 #: its p = 3n coordinates over T frames, which is p sigma^2 log T in squared error, sigma^2 the
 #: residual's variance per coordinate (the noise). A shape is kept when dSSE_j >= MDL_KEEP * cost.
-#: benchmarks/blendshapes.py, two draws of the synthetic sets (--seed 0 / 1; shapes for the true 53 and
+#: benchmarks/blendshapes.py, two draws of the synthetic sets (--seeds 0,1; shapes for the true 53 and
 #: 35, x PCA bound): at 1.0 ict 58 / 58 (0.955 / 0.890x), ict-sparse 39 / 54 (0.990 / 0.955x: 1.54x the
 #: true count on seed 1); at 1.5 ict 50 / 50 (0.974 / 0.906x), ict-sparse 30 / 45 (0.992 / 0.972x, at
 #: most 1.29x the count); at 2.0 ict 39 (1.035x) and ict-sparse 28 (1.016x) on seed 0, over the bound.
-#: A third draw (--seed 2) meets neither bound at either value: at 1.0 ict 56 (1.022x), ict-sparse 54
+#: A third draw (seed 2) meets neither bound at either value: at 1.0 ict 56 (1.022x), ict-sparse 54
 #: (1.54x the count, 0.966x); at 1.5 ict 46 (1.03x), ict-sparse 48 (1.37x, 0.98x). The clips' counts
 #: do not move (growth sets them there).
 MDL_KEEP = 1.5
