@@ -20,11 +20,11 @@ Methods: facemorph's default policy (and the same model fitted with signed weigh
 down to -1: an analysis fit, not an animation one), the paper's policy (tolerances 10 and 50 cm^2), and as
 references the PCA bound (an offline SVD of the training frames with as many shapes as the method
 kept, fitted unbounded to the held-out frames), the same with the default vertex groups apart (each
-group's own components, the strongest k of all: what shapes confined to the groups could reach without
-bounds) and, where known, the oracle. Figures: shapes kept,
-held-out RMS median (mm, against the clean truth where there is one), its ratios to the two PCA
-references with the same number of shapes, the closed-lip gap error (mm), and the generation's cost per training frame
-(the online pass and the end of the take's refinement and pruning, over the training frames).
+group's own components, the strongest k of all: what shapes confined to the groups could reach
+without bounds) and, where known, the oracle. Figures: shapes kept, held-out RMS median (mm, against
+the clean truth where there is one), its ratios to the two PCA references with the same number of
+shapes, the closed-lip gap error (mm), and the generation's cost per training frame (the online pass
+and the end of the take's refinement and pruning, over the training frames).
 Then the bounded fit's cost per frame at k = 50 against scipy's lsq_linear, in the same run.
 
 Each synthetic set is drawn once per seed (``--seeds``, default 0, 1 and 2: the figures move from
@@ -36,6 +36,7 @@ Usage: python benchmarks/blendshapes.py [--seeds 0,1,2] [--no-clips]
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from pathlib import Path
@@ -49,7 +50,7 @@ from benchmarks.common import shared_clips, shared_data, table, write_results
 from benchmarks.ict import canonical_correspondences, load_ict
 from benchmarks.landmarks import CACHE
 from facemorph.blendshapes import BlendshapeModel, BoundedSolver, GenerationSettings, autogen, fit_sequence
-from facemorph.blendshapes.groups import resolve_groups
+from facemorph.blendshapes.groups import preset_groups
 from facemorph.blendshapes.regularise import LIP_FIT_WEIGHT
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import group_pca_reconstruction, lip_gap_error_mm, pca_reconstruction, rms_mm
@@ -134,21 +135,22 @@ def clip_sets(data: Path) -> dict[str, dict]:
     return out
 
 
-def group_labels(neutral: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n,) int: each vertex's strongest vertex group of the default settings (their soft weights' argmax)."""
-    _, weights = resolve_groups(GenerationSettings().groups, neutral, faces)
+@functools.cache
+def group_labels() -> np.ndarray:
+    """(468,) int: each vertex's strongest vertex group of the default preset (its soft weights'
+    argmax; a preset is defined on the canonical face, so once for every set)."""
+    _, weights = preset_groups(GenerationSettings().groups)
     return np.argmax(weights, axis=0)
 
 
 def pca_bounds(train: np.ndarray, test: np.ndarray, test_clean: np.ndarray, neutral: np.ndarray,
-               faces: np.ndarray, k: int) -> tuple[float, float]:
+               k: int) -> tuple[float, float]:
     """The held-out RMS medians (mm) of the PCA bound with ``k`` components, whole face and with the
     default vertex groups apart (:func:`facemorph.metrics.group_pca_reconstruction`)."""
     if not k:
         return np.nan, np.nan
     whole = np.median(rms_mm(pca_reconstruction(train, test, neutral, k), test_clean))
-    labels = group_labels(neutral, faces)
-    apart = np.median(rms_mm(group_pca_reconstruction(train, test, neutral, labels, k), test_clean))
+    apart = np.median(rms_mm(group_pca_reconstruction(train, test, neutral, group_labels(), k), test_clean))
     return float(whole), float(apart)
 
 
@@ -164,7 +166,7 @@ def evaluate(name: str, ds: dict, faces: np.ndarray, settings: GenerationSetting
     online = (time.perf_counter() - t0) / split
     fit_settings = settings or GenerationSettings()
     k = model.n_shapes
-    pca, grouped = pca_bounds(train, test, test_clean, model.neutral, faces, k)
+    pca, grouped = pca_bounds(train, test, test_clean, model.neutral, k)
     rows = []
     for reverse in reverses:
         held = fit_sequence(model, test, lip_fit=fit_settings.lip_fit, overdrive=fit_settings.overdrive,
@@ -187,7 +189,7 @@ def oracle_row(name: str, ds: dict, faces: np.ndarray) -> dict:
     held = fit_sequence(model, ds["noisy"][split:])
     recon = model.evaluate(held.weights.astype(np.float64))
     e = rms_mm(recon, ds["clean"][split:])
-    pca, grouped = pca_bounds(ds["noisy"][:split], ds["noisy"][split:], ds["clean"][split:], neutral, faces, k)
+    pca, grouped = pca_bounds(ds["noisy"][:split], ds["noisy"][split:], ds["clean"][split:], neutral, k)
     gap, closed = lip_gap_error_mm(recon, ds["clean"][split:], neutral)
     return {"shapes": k, "rms": float(np.median(e)), "pca": pca, "grouped": grouped,
             "ratio": float(np.median(e) / pca), "gap": gap, "closed": closed, "us": None}
