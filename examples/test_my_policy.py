@@ -3,8 +3,8 @@ pytest plugin; run it with ``pytest examples/`` once facemorph is installed).
 
 It checks a generation policy on a synthetic performance with known truth: weights valid, the
 held-out frames within 1.5 mm RMS on the lips, closed lips within 0.5 mm of closed.
-``FACEMORPH_EXAMPLE_POLICY=too-few-shapes`` swaps in a deliberately wrong policy (a cap of one shape),
-to see how a failure reads.
+``FACEMORPH_EXAMPLE_POLICY=too-few-shapes`` swaps in a deliberately wrong policy (a growth threshold
+no expression passes: no shapes at all), to see how a failure reads.
 """
 
 import os
@@ -15,7 +15,7 @@ from facemorph.blendshapes import GenerationSettings, autogen, fit_sequence
 from facemorph.metrics import lip_gap_error_mm
 from facemorph.testing import assert_meshes_close, assert_weights_valid
 
-POLICIES = {"mine": GenerationSettings(threshold_mm=1.0), "too-few-shapes": GenerationSettings(max_shapes=1)}
+POLICIES = {"mine": GenerationSettings(threshold_mm=1.0), "too-few-shapes": GenerationSettings(threshold_mm=30.0)}
 POLICY = POLICIES[os.environ.get("FACEMORPH_EXAMPLE_POLICY", "mine")]
 
 

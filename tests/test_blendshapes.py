@@ -288,10 +288,30 @@ def test_closed_lip_term_matches_lsq_linear(field_model, lip_frames):
     grown = BoundedSolver(field_model.without_shapes([k - 1]), l2=0.01, lip_weight=lw)
     grown.add_shape(field_model)
     assert np.abs(grown.solve_many(frames, chain=False) - refs).max() < 1e-9
+    # each frame warm-started from its own earlier weights (the refinement's reservoir): the same answers,
+    # from any start, the closed frames and the open ones each from their rows
+    rng = np.random.default_rng(5)
+    for start in (refs, rng.uniform(-0.5, 1.5, refs.shape)):
+        warm = BoundedSolver(field_model, l2=0.01, lip_weight=lw).solve_many(frames, chain=False, start=start)
+        assert np.abs(warm - refs).max() < 1e-9
     # with the temporal term the frames are solved one by one: the same as solving them in turn
     seq = BoundedSolver(field_model, l2=0.01, lt=0.5, lip_weight=lw)
     turn = BoundedSolver(field_model, l2=0.01, lt=0.5, lip_weight=lw)
     assert np.abs(seq.solve_many(frames) - np.stack([turn.solve(f) for f in frames])).max() < 1e-12
+
+
+def test_warm_starts_of_unrelated_frames_are_checked(field_model):
+    from facemorph.blendshapes.bpp import BoxQP
+
+    solver = BoundedSolver(field_model)
+    frames = np.repeat(field_model.neutral[None], 3, axis=0)
+    with pytest.raises(ValueError, match=r"start: expected \(3, \d+\) weights with chain=False, got \(2, "):
+        solver.solve_many(frames, chain=False, start=np.zeros((2, field_model.n_shapes)))
+    with pytest.raises(ValueError, match="start: expected"):
+        solver.solve_many(frames, chain=True, start=np.zeros((3, field_model.n_shapes)))
+    qp = BoxQP(np.eye(2))
+    with pytest.raises(ValueError, match=r"x0: expected \(k,\) = \(2,\), or \(3, 2\) with chain=False, got \(3, 3\)"):
+        qp.solve_many(np.zeros((3, 2)), np.zeros((3, 3)), chain=False)
 
 
 def test_closed_lip_term_trades_the_face_for_the_gap(face, field_model, lip_frames):
@@ -577,6 +597,52 @@ def test_a_shape_that_only_explains_noise_does_not_pay_for_itself(face):
     assert np.allclose(np.diag(cos), 1.0)
     removed = gen.prune()
     assert removed == ["s2"] and gen.model.names == ["s0", "s1"]
+
+
+def test_a_mixed_shape_is_replaced_by_the_motion_the_shapes_missed(face):
+    """Three motions, a model with two of them and a mix of those two in place of the third: the
+    replacement move puts the missed motion (brow) where the mix was, and the frames' error falls to
+    the noise; the count and the names stay."""
+    fields = expression_fields()
+    rng = np.random.default_rng(11)
+    jaw, smile, brow = fields["jaw_open"], fields["smile_left"], fields["brow_raise"]
+    w = rng.uniform(0, 1, (400, 3)) * (rng.uniform(size=(400, 3)) < 0.5)
+    gen = _generator_with(face, np.stack([jaw, smile, 0.5 * (jaw + smile)]), np.zeros((400, 0)), noise_cm=0.0)
+    truth = face.vertices + np.einsum("tk,knc->tnc", w, np.stack([jaw, smile, brow]))
+    gen._buffered = gen._seen = 0
+    for f in truth + rng.normal(0, 0.01, truth.shape):
+        gen._remember(f)
+    before = gen.solver.fit_many(gen._buffer[: gen._buffered]).rms_mm
+    assert gen.replace_weak() >= 1
+    after = gen.solver.fit_many(gen._buffer[: gen._buffered]).rms_mm
+    assert gen.model.names == ["s0", "s1", "s2"] and gen.model.n_shapes == 3
+    eff = gen.model.effective_deltas().reshape(3, -1)
+    cos = eff @ brow.reshape(-1) / (np.linalg.norm(eff, axis=1) * np.linalg.norm(brow))
+    assert cos.max() > 0.99  # one shape is the brow now
+    # mm: the frames with the brow up were 1-1.6 mm off; the noise (0.17 mm a vertex) is what is left
+    assert np.quantile(after, 0.95) < 0.25 and np.quantile(before, 0.95) > 1.0
+
+
+def test_no_replacement_when_the_shapes_explain_the_frames(face):
+    fields = expression_fields()
+    rng = np.random.default_rng(12)
+    shapes = np.stack([fields["jaw_open"], fields["smile_left"], fields["brow_raise"]])
+    w = rng.uniform(0, 1, (300, 3)) * (rng.uniform(size=(300, 3)) < 0.5)
+    gen = _generator_with(face, shapes, w, noise_cm=0.01)
+    deltas = gen.model.deltas.copy()
+    assert gen.replace_weak() == 0
+    assert np.array_equal(gen.model.deltas, deltas)  # every refused move is undone exactly
+
+
+def test_strongest_direction_matches_the_svd():
+    from facemorph.blendshapes.generation import _strongest_direction
+
+    rng = np.random.default_rng(13)
+    u, _ = np.linalg.qr(rng.normal(size=(200, 5)))
+    v, _ = np.linalg.qr(rng.normal(size=(60, 5)))
+    rows = (u * [10.0, 5, 2, 1, 0.5]) @ v.T + 1e-3 * rng.normal(size=(200, 60))
+    ref = np.linalg.svd(rows, full_matrices=False)[2][0]
+    assert abs(float(_strongest_direction(rows) @ ref)) > 1 - 1e-9
 
 
 def test_parallel_shapes_are_merged_and_the_rest_kept(face):

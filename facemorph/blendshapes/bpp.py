@@ -204,10 +204,15 @@ class BoxQP:
                    chain: bool = True) -> NDArray[np.float64]:
         """(T, k) minimisers for (T, k) right-hand sides. ``chain``: each frame starts from the previous
         frame's pattern (a coherent sequence); else every frame starts from ``x0``'s (default x = 0's: at
-        lo where lo is 0, free where it is below)."""
+        lo where lo is 0, free where it is below), or, for a (T, k) ``x0``, each from its own row's (an
+        earlier answer to nearly the same problem: the same minimisers, in fewer rounds)."""
         cs = np.ascontiguousarray(cs, np.float64)
         t, k = cs.shape
         xs = np.empty((t, k))
+        if x0 is not None and np.ndim(x0) == 2:
+            if chain or np.shape(x0) != (t, k):
+                raise ValueError(f"x0: expected (k,) = ({k},), or ({t}, {k}) with chain=False, got {np.shape(x0)}")
+            return self._solve_apart(cs, self.pattern(x0), xs)
         start = self.pattern(x0) if x0 is not None else (self.state if chain else self.pattern(np.zeros(k)))
         if chain:
             # one frame at a time so each takes the pattern the previous one ended with
@@ -217,11 +222,17 @@ class BoxQP:
                              self._chol, self._last_free) < 0:
                     raise np.linalg.LinAlgError("normal matrix not positive definite")
             return xs
-        states = np.tile(start, (t, 1))
-        if bpp_solve_many(self.h, cs, self.lo, self.hi, states, xs, self._work, self._iwork, self._chol,
-                          self._last_free) < 0:
+        return self._solve_apart(cs, np.tile(start, (t, 1)), xs)
+
+    def _solve_apart(self, cs: NDArray[np.float64], states: NDArray[np.int8], xs: NDArray[np.float64]
+                     ) -> NDArray[np.float64]:
+        """Unrelated frames, each from its row of ``states`` ((T, k) int8, in/out)."""
+        status = bpp_solve_many(self.h, cs, self.lo, self.hi, states, xs, self._work, self._iwork, self._chol,
+                                self._last_free)
+        if status < 0:
             raise np.linalg.LinAlgError("normal matrix not positive definite")
-        self.state[:] = states[-1]
+        if len(states):
+            self.state[:] = states[-1]
         return xs
 
 

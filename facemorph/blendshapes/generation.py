@@ -17,7 +17,9 @@ Policies
     create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
     skipped when every shape is in use. At the end of a take (:meth:`AutoGenerator.finish`) the
     shapes are refined, those that do not pay for themselves are removed, near-parallel ones of a
-    group merged, and ones of different groups that move together joined (:data:`JOIN_COS`).
+    group merged, and ones of different groups that move together joined (:data:`JOIN_COS`); then
+    weak shapes are replaced by what the shapes miss, where that lowers the remembered frames' error
+    (:data:`REPLACE_ROUNDS`).
 
 Both refit the frame after adding, so the reported weights and error include the new shapes.
 """
@@ -76,6 +78,21 @@ MERGE_COS = 0.95
 #: (1.44x); the synthetic sets' shapes move independently and none is joined. At 0.9 d3's RMS rose
 #: to 0.890 mm; at 0.97 d9 joined nothing.
 JOIN_COS = 0.95
+#: Replacement moves at the end of a take (:meth:`AutoGenerator.replace_weak`), after the pruning: the
+#: least-worth generated shape not yet tried is replaced by the strongest direction of what the shapes
+#: leave on the remembered frames (its group's part), refined REPLACE_REFINE times, and kept only if
+#: the remembered frames' error drops. Growth adds each shape from one frame's residual, so a late
+#: shape is often a mix of motions the others half cover; the alternation alone does not leave that
+#: local optimum. benchmarks/blendshapes.py (x PCA bound, 0 -> 12 moves; README "Replacement
+#: moves"): ict seed 2 1.029 -> 0.986, ict-sparse 0.992 -> 0.972, ict-sparse seed 2 0.978 -> 0.952,
+#: d9 1.389 -> 1.258 (held-out RMS 1.217 -> 1.108 mm), ict 0.974 -> 0.978, seed 1 0.906 / 0.972 ->
+#: 0.917 / 0.976, d3 1.058 -> 1.077 at the same RMS (its re-based neutral moves the bound), W040
+#: unchanged; the counts do not move. 1.1-1.5 s at the end of a 1000-frame take with 50 shapes.
+REPLACE_ROUNDS = 12
+REPLACE_REFINE = 2
+#: Relative tolerance of the residual's strongest direction (ARPACK's Lanczos; 30 power iterations
+#: instead were up to 36 degrees off it where a group's two strongest directions are close).
+DIRECTION_TOL = 1e-8
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
 REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
@@ -271,6 +288,8 @@ class AutoGenerator:
         self.refinements = 0
         self.extended = 0
         self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`)
+        self.replaced = 0  # the end of the take's kept replacement moves (:meth:`replace_weak`)
+        self._reservoir_weights: NDArray[np.float64] | None = None  # the last reservoir fit's, a warm start
         #: what the last frame's generation test compared with the threshold (mm): the largest group
         #: RMS of the regularised residual (default policy), or the frame RMS (paper policy); NaN for
         #: a frame the growth did not test (a frozen model, a covered mouth, a settling track)
@@ -485,9 +504,9 @@ class AutoGenerator:
         x = self._buffer[: self._buffered] - self.model.neutral
         targets = self._buffer_target_rows()
         for _ in range(iterations):
-            a = self.solver.solve_many(x + self.model.neutral, chain=False, targets=targets)  # each on its own
+            a = self._solve_reservoir(self.solver, x + self.model.neutral, targets)
             ata = a.T @ a
-            atx = np.einsum("tk,tnc->knc", a, x)
+            atx = (a.T @ x.reshape(len(x), -1)).reshape(len(a.T), *x.shape[1:])  # BLAS, not einsum
             wv = self.model.group_weights[self.model.shape_group].T  # (n, k): shape j's weight at vertex v
             k = self.model.n_shapes
             scale = np.trace(ata) / k + 1e-12
@@ -635,23 +654,90 @@ class AutoGenerator:
         worth, cos, _ = self._shape_statistics()
         return worth, cos
 
-    def _shape_statistics(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    def _shape_statistics(self, fit: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+                          ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """:meth:`shape_worth`, and the (k, k) Gram matrix of the shapes' weights on the remembered
-        frames (A^T A: how much each moves, and with which others)."""
+        frames (A^T A: how much each moves, and with which others); ``fit``: the current model's
+        :meth:`_reservoir_fit`, if already made."""
         k = self.model.n_shapes
         if k == 0 or self._buffered < 2:
             return np.full(k, np.inf), np.zeros((k, k)), np.zeros((k, k))
-        x = self._buffer[: self._buffered]
         sv = self.solver
-        a = sv.solve_many(x, chain=False, targets=self._buffer_target_rows())
-        r = x.reshape(len(x), -1) - sv._neutral - a @ sv._a
+        a, r = self._reservoir_fit() if fit is None else fit
         p = r.shape[1]
-        sigma2 = float(np.einsum("ij,ij->", r, r)) / (len(x) * p)
+        sigma2 = float(np.einsum("ij,ij->", r, r)) / (len(r) * p)
         h_inv = np.linalg.inv(sv.hessian())
         gain = (a**2).sum(axis=0) / np.maximum(np.diag(h_inv), 1e-300)
-        cost = max(p * sigma2 * np.log(len(x)), 1e-300)
+        cost = max(p * sigma2 * np.log(len(r)), 1e-300)
         norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
         return gain / cost, sv._gram / np.outer(norms, norms), a.T @ a
+
+    def _reservoir_fit(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The remembered frames fitted each on its own (the refinement's weights): (b, k) weights and
+        the (b, 3n) residuals, cm."""
+        x = self._buffer[: self._buffered]
+        sv = self.solver
+        a = self._solve_reservoir(sv, x, self._buffer_target_rows())
+        return a, x.reshape(len(x), -1) - sv._neutral - a @ sv._a
+
+    def _solve_reservoir(self, solver: BoundedSolver, frames: NDArray[np.float64],
+                         targets: NDArray[np.float64] | None) -> NDArray[np.float64]:
+        """The remembered frames' weights (b, k), each frame on its own, warm-started from its last
+        weights when the shape count still matches (the same answers: the solver is exact)."""
+        last = self._reservoir_weights
+        start = last if last is not None and last.shape == (len(frames), solver.k) else None
+        a = solver.solve_many(frames, chain=False, targets=targets, start=start)
+        self._reservoir_weights = a
+        return a
+
+    def replace_weak(self, rounds: int = REPLACE_ROUNDS) -> int:
+        """Try replacing weak generated shapes by what the shapes miss (:data:`REPLACE_ROUNDS`).
+
+        Each move takes the generated shape of least worth (:meth:`shape_worth`) not tried yet, puts
+        in its place the strongest direction of the remembered frames' residual within its vertex
+        group (weight 1 at the residual's 99th percentile along it), refines every shape
+        :data:`REPLACE_REFINE` times and keeps the result only if the remembered frames' squared error
+        went down; otherwise the model is restored and the next-weakest is tried (a shape whose move was
+        refused is not tried again; the new shape of a kept move may be). Named shapes are never
+        replaced. Returns the moves kept."""
+        if self.prior or self.model.n_shapes == 0 or self._buffered < 2 * self.model.n_shapes:
+            return 0
+        kept, tried = 0, set()
+        a, r = self._reservoir_fit()  # the current model's: after a refused move it is again
+        for _ in range(rounds):
+            before = float(np.einsum("ij,ij->", r, r))
+            worth, _, _ = self._shape_statistics((a, r))
+            untried = [int(j) for j in np.argsort(worth) if self.model.names[j] not in tried]
+            if not untried:
+                break
+            j = untried[0]
+            tried.add(self.model.names[j])
+            w = self.model.group_weights[self.model.shape_group[j]]
+            rg = (r.reshape(len(r), -1, 3) * w[None, :, None]).reshape(len(r), -1)
+            v = _strongest_direction(rg)
+            coef = rg @ v
+            if -coef.min() > coef.max():  # the side the frames go further along
+                v, coef = -v, -coef
+            extent = float(np.quantile(coef, 0.99))
+            if not extent > 0:
+                continue
+            old, prev = self.model, self.solver.prev
+            deltas = old.deltas.copy()
+            deltas[j] = (extent * v).reshape(-1, 3)
+            self._install(old.with_deltas(deltas))
+            self.solver.prev = prev
+            self.refine(REPLACE_REFINE)
+            a_new, r_new = self._reservoir_fit()
+            if float(np.einsum("ij,ij->", r_new, r_new)) < before:
+                kept += 1
+                a, r = a_new, r_new
+                tried.discard(self.model.names[j])  # the new shape may be replaced in its turn
+            else:
+                self._install(old)
+                self.solver.prev = prev
+        if kept:
+            log.info("replaced %d weak shapes by what the shapes missed", kept)
+        return kept
 
     def prune(self, rounds: int = MDL_ROUNDS) -> list[str]:
         """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`), merge
@@ -732,13 +818,15 @@ class AutoGenerator:
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
-        shapes that do not pay for themselves, then re-base the neutral (``settings.rebase_neutral``, a
+        shapes that do not pay for themselves and replace weak ones where that lowers the
+        remembered frames' error (:meth:`replace_weak`), then re-base the neutral (``settings.rebase_neutral``, a
         model without named shapes; :meth:`rebase_neutral`); default policy only. Pruning renumbers the
         shapes: the frames are to be refitted after it."""
         if self.settings.policy == "default" and self.settings.refine_every:
             self.refine(iterations)
             if prune:
                 self.pruned = self.prune()
+                self.replaced = self.replace_weak()
             if self.settings.rebase_neutral and not self.prior:
                 self.rebase_neutral()
 
@@ -788,6 +876,20 @@ class AutoGenerator:
             fit.upper = None if fit.upper is None else fit.upper[col]
             fit.lower = None if fit.lower is None else fit.lower[col]
         return fit
+
+
+def _strongest_direction(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The unit (p,) right singular vector of (b, p) ``rows`` with the largest singular value (its
+    sign arbitrary): Lanczos (ARPACK, from a fixed start: deterministic) rather than a full SVD."""
+    from scipy.sparse.linalg import svds
+
+    if min(rows.shape) < 3:  # ARPACK needs k < min(shape); tiny cases take the dense SVD
+        return np.linalg.svd(rows, full_matrices=False)[2][0]
+    start = rows[int(np.argmax(np.einsum("ij,ij->i", rows, rows)))]  # the largest row
+    if rows.shape[0] <= rows.shape[1]:  # ARPACK iterates on the smaller side, and starts there
+        start = rows @ start
+    _, _, vt = svds(rows, k=1, v0=start, tol=DIRECTION_TOL, solver="arpack")
+    return vt[0]
 
 
 def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> SequenceFit:

@@ -356,11 +356,13 @@ class BoundedSolver:
                 other.state[:] = qp.state
 
     def solve_many(self, frames: NDArray[np.float64], chain: bool = True,
-                   targets: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+                   targets: NDArray[np.float64] | None = None,
+                   start: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Weights (T, k) for (T, n, 3) frames in one matrix product: ``chain`` warm-starts each frame
         from the one before (a sequence; the temporal term ``lt`` then links them too), else every
-        frame starts at zero on its own (a set of unrelated frames, as the refinement's reservoir).
-        ``targets`` (T, k): each frame's target for ``shape_ridge`` (NaN: none)."""
+        frame starts at zero on its own (a set of unrelated frames, as the refinement's reservoir), or
+        from its row of ``start`` (T, k), earlier weights of the same frames (the same answers, in
+        fewer solver rounds). ``targets`` (T, k): each frame's target for ``shape_ridge`` (NaN: none)."""
         f = np.asarray(frames, np.float64).reshape(len(frames), -1)
         c = (f - self._neutral) @ self._am.T
         if targets is not None:
@@ -380,13 +382,16 @@ class BoundedSolver:
                 self._share_pattern(qp)
             self._prev = prev
             return out
-        x0 = None if chain else np.zeros(self.k)
+        if start is not None and (chain or np.shape(start) != c.shape):
+            raise ValueError(f"start: expected {c.shape} weights with chain=False, got {np.shape(start)}")
+        x0 = None if chain else (np.zeros(self.k) if start is None else np.asarray(start, np.float64))
         if not closed.any():
             out = self._qp.solve_many(c, x0, chain=chain)
         else:  # the open and the closed frames, each set chained through itself (the answers are exact)
             out = np.empty_like(c)
-            out[~closed] = self._qp.solve_many(c[~closed], x0, chain=chain)
-            out[closed] = self._qp_lip.solve_many(c[closed], x0, chain=chain)
+            per_frame = x0 is not None and np.ndim(x0) == 2
+            out[~closed] = self._qp.solve_many(c[~closed], x0[~closed] if per_frame else x0, chain=chain)
+            out[closed] = self._qp_lip.solve_many(c[closed], x0[closed] if per_frame else x0, chain=chain)
         if chain and len(out):
             self.prev = out[-1]
         return out
