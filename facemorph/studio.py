@@ -36,6 +36,32 @@ log = logging.getLogger(__name__)
 DISPLAY_IMAGE_PX = 480
 #: Frames of error history kept for the plot.
 HISTORY_FRAMES = 3000
+#: A screenshot's 3D view shows the meshes when at least VIEW_DRAWN_SHARE of its pixels differ from
+#: its dominant colour (the scene's clear colour as rendered, which tone mapping moves off the set
+#: value: white comes out about (230, 225, 219)) by more than VIEW_DRAWN_DELTA (sum over R, G, B,
+#: 0-255 each). The meshes fill 10-30% of the view; antialiasing and dithering stay under the delta.
+VIEW_DRAWN_SHARE = 0.01
+VIEW_DRAWN_DELTA = 60
+
+
+def view_shows_meshes(pixels: NDArray[np.integer]) -> bool:
+    """Whether a grabbed image of the 3D view shows something drawn on its background.
+
+    A screenshot taken before the compositor has put the first frame with the meshes on screen
+    shows one flat colour: the bare background, or a view not yet cleared.
+
+    Parameters
+    ----------
+    pixels : (h, w, 3) integer array
+        The view as grabbed, RGB, 0-255.
+    """
+    px = np.asarray(pixels)
+    if px.ndim != 3 or px.shape[2] < 3 or not px.size:
+        raise ValueError(f"pixels: expected an (h, w, 3) RGB image, got shape {px.shape}")
+    rgb = px[..., :3].reshape(-1, 3).astype(np.float64)
+    background = np.median(rgb, axis=0)
+    differs = np.abs(rgb - background).sum(axis=1) > VIEW_DRAWN_DELTA
+    return bool(differs.mean() >= VIEW_DRAWN_SHARE)
 
 
 @dataclass

@@ -171,6 +171,26 @@ def test_studio_window_screenshot(tmp_path):
     assert env_cfg.exists()  # settings persisted on exit
 
 
+def test_a_view_shows_meshes_only_when_enough_of_it_differs_from_its_background():
+    from facemorph.studio import view_shows_meshes
+
+    bare = np.empty((200, 300, 3), np.uint8)
+    bare[:] = (230, 225, 219)  # white as the renderer's tone mapping shows it
+    assert not view_shows_meshes(bare)  # the bare background: the meshes not on screen yet
+    dithered = bare.copy()
+    dithered[::7, ::5] -= 15  # dithering and antialiasing stay under the delta
+    assert not view_shows_meshes(dithered)
+    drawn = bare.copy()
+    drawn[50:110, 80:200] = (200, 40, 40)  # a mesh over 12% of the view
+    assert view_shows_meshes(drawn)
+    speck = bare.copy()
+    speck[50:52, 80:90] = (200, 40, 40)  # 0.03%: not the meshes
+    assert not view_shows_meshes(speck)
+    assert not view_shows_meshes(np.zeros_like(bare))  # a view not yet cleared
+    with pytest.raises(ValueError, match=r"pixels: expected an \(h, w, 3\) RGB image, got shape \(200, 300\)"):
+        view_shows_meshes(bare[..., 0])
+
+
 def test_error_plot_draws_the_curve_threshold_and_markers():
     from facemorph.render import error_plot_image
 

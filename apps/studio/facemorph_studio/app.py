@@ -619,28 +619,46 @@ class StudioWindow:
         waited = time.monotonic() - self._t_open
         if waited < self.quit_after:
             return
+        in_time = waited < self.quit_after + SCREENSHOT_TIMEOUT_S
         if self.screenshot is not None and self.engine is not None and self._frames_drawn < SHOT_SETTLE_FRAMES:
-            if waited < self.quit_after + SCREENSHOT_TIMEOUT_S and self.engine.error is None:
+            if in_time and self.engine.error is None:
                 return
             self.failure = (f"--screenshot: no frame with the meshes was drawn in {waited:.0f} s"
                             if self.engine.error is None else f"--screenshot: {self.engine.error}")
             self._shot_done = True
             self.window.close()
             return
+        img = self._grab() if self.screenshot is not None else None
+        if img is not None and self.engine is not None and not self._view_on_screen(img):
+            # drawn, but the screen still shows an older frame (a loaded machine's compositor is late)
+            if in_time:
+                return
+            self.failure = f"--screenshot: the 3D view was still empty on screen after {waited:.0f} s"
+            self._shot_done = True
+            self.window.close()
+            return
         self._shot_done = True
-        if self.screenshot is not None:
-            self._save_screenshot(self.screenshot)
+        if img is not None:
+            self.screenshot.parent.mkdir(parents=True, exist_ok=True)
+            img.save(self.screenshot)
+            log.info("screenshot %s (%dx%d)", self.screenshot, img.width, img.height)
         self.window.close()
 
-    def _save_screenshot(self, path: Path) -> None:
+    def _grab(self):
+        """The window as it is on screen (a PIL image)."""
         from PIL import ImageGrab
 
         frame = self.window.os_frame
-        img = ImageGrab.grab(bbox=(frame.x, frame.y, frame.x + frame.width, frame.y + frame.height),
-                             xdisplay=os.environ.get("DISPLAY"))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        img.save(path)
-        log.info("screenshot %s (%dx%d)", path, img.width, img.height)
+        return ImageGrab.grab(bbox=(frame.x, frame.y, frame.x + frame.width, frame.y + frame.height),
+                              xdisplay=os.environ.get("DISPLAY"))
+
+    def _view_on_screen(self, img) -> bool:
+        """Whether the grabbed window shows the meshes in its 3D view (not the colour bar)."""
+        from facemorph.studio import view_shows_meshes
+
+        v = self.scene.frame
+        crop = np.asarray(img.convert("RGB"))[v.y : v.y + v.height, v.x : v.x + v.width]
+        return crop.size > 0 and view_shows_meshes(crop)
 
     def _on_close(self) -> bool:
         if self.engine is not None:
