@@ -634,6 +634,44 @@ def test_no_replacement_when_the_shapes_explain_the_frames(face):
     assert np.array_equal(gen.model.deltas, deltas)  # every refused move is undone exactly
 
 
+def test_a_motion_split_between_two_shapes_is_merged_into_one(face):
+    """Three motions and a model with four shapes, the brow split between two of them (the brow plus
+    and minus a third of the smile, each used half the time): the pair merge makes them one brow; the
+    frames' error stays at the noise; the shape of least worth is the one removed."""
+    fields = expression_fields()
+    rng = np.random.default_rng(14)
+    jaw, smile, brow = fields["jaw_open"], fields["smile_left"], fields["brow_raise"]
+    w = rng.uniform(0, 1, (400, 3)) * (rng.uniform(size=(400, 3)) < 0.5)
+    model = [jaw, smile, brow + smile / 3, brow - smile / 3]
+    gen = _generator_with(face, np.stack(model), np.zeros((400, 0)), noise_cm=0.0)
+    truth = face.vertices + np.einsum("tk,knc->tnc", w, np.stack([jaw, smile, brow]))
+    gen._buffered = gen._seen = 0
+    for f in truth + rng.normal(0, 0.01, truth.shape):
+        gen._remember(f)
+    removed = gen.merge_pairs()
+    assert len(removed) == 1 and removed[0] in ("s2", "s3") and gen.model.n_shapes == 3
+    assert gen.model.names[:2] == ["s0", "s1"]  # the other shapes keep their names and order
+    eff = gen.model.effective_deltas().reshape(3, -1)
+    cos = eff @ brow.reshape(-1) / (np.linalg.norm(eff, axis=1) * np.linalg.norm(brow))
+    assert cos.max() > 0.99
+    after = gen.solver.fit_many(gen._buffer[: gen._buffered]).rms_mm
+    assert np.quantile(after, 0.95) < 0.25  # mm: the noise (0.17 mm a vertex)
+
+
+def test_no_pair_merge_between_distinct_motions(face):
+    """Both smiles and the left smile alone are close shapes (cosine 0.7) but two motions, used
+    apart: merging them costs far more than a shape's description, and each try is undone exactly."""
+    fields = expression_fields()
+    rng = np.random.default_rng(15)
+    both = fields["smile_left"] + fields["smile_right"]
+    shapes = np.stack([fields["jaw_open"], both, fields["smile_left"], fields["brow_raise"]])
+    w = rng.uniform(0, 1, (300, 4)) * (rng.uniform(size=(300, 4)) < 0.5)
+    gen = _generator_with(face, shapes, w, noise_cm=0.01)
+    deltas = gen.model.deltas.copy()
+    assert gen.merge_pairs() == []
+    assert np.array_equal(gen.model.deltas, deltas) and gen.model.names == ["s0", "s1", "s2", "s3"]
+
+
 def test_strongest_direction_matches_the_svd():
     from facemorph.blendshapes.generation import _strongest_direction
 

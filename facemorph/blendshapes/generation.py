@@ -90,6 +90,27 @@ JOIN_COS = 0.95
 #: unchanged; the counts do not move. 1.1-1.5 s at the end of a 1000-frame take with 50 shapes.
 REPLACE_ROUNDS = 12
 REPLACE_REFINE = 2
+#: Pair merges at the end of a take (:meth:`AutoGenerator.merge_pairs`), after the replacement moves:
+#: up to PAIR_MERGE_ROUNDS times the generated shape of least worth not tried yet and its closest
+#: shape of the same vertex group (effective-delta cosine at least PAIR_MERGE_COS) become one shape,
+#: the strongest direction of what the two move together on the remembered frames, refined
+#: PAIR_MERGE_REFINE times; the merge is kept if the remembered frames' squared error rose by less
+#: than PAIR_MERGE_KEEP of a shape's description cost (the MDL cost of :data:`MDL_KEEP`). At 0.5 that
+#: is, at 1000 remembered frames, Mallows' Cp for one whole-face shape fewer (2 (T + p) sigma^2: its T
+#: weights and p coordinates fitted to noise). Growth leaves pairs that split one motion between them,
+#: which pruning (one shape at a time, by its Hessian worth) keeps. benchmarks/blendshapes.py over five
+#: draws (README "Pair merges"): ict-sparse seed 2 48 -> 42 shapes (1.37 -> 1.20x the true count),
+#: seed 3 47 -> 41 (1.34 -> 1.17x), every draw under the PCA bound, held-out RMS equal or lower on all
+#: ten synthetic sets; the clips merge nothing. At 1.5, or at 0.5 with 16 or 40 tries, ict and ict
+#: seed 2 went over the bound (up to 1.03x); Cp with the group's own coordinates merged too little
+#: (ict-sparse seed 2 47 shapes).
+PAIR_MERGE_ROUNDS = 12
+PAIR_MERGE_REFINE = 2
+PAIR_MERGE_KEEP = 0.5
+PAIR_MERGE_COS = 0.3
+#: A vertex-group weight below this holds no delta (the merged delta is its effective shape divided
+#: by the weight, which would blow up noise where the group fades out).
+GROUP_WEIGHT_EPS = 1e-3
 #: Relative tolerance of the residual's strongest direction (ARPACK's Lanczos; 30 power iterations
 #: instead were up to 36 degrees off it where a group's two strongest directions are close).
 DIRECTION_TOL = 1e-8
@@ -664,11 +685,9 @@ class AutoGenerator:
             return np.full(k, np.inf), np.zeros((k, k)), np.zeros((k, k))
         sv = self.solver
         a, r = self._reservoir_fit() if fit is None else fit
-        p = r.shape[1]
-        sigma2 = float(np.einsum("ij,ij->", r, r)) / (len(r) * p)
         h_inv = np.linalg.inv(sv.hessian())
         gain = (a**2).sum(axis=0) / np.maximum(np.diag(h_inv), 1e-300)
-        cost = max(p * sigma2 * np.log(len(r)), 1e-300)
+        cost = _description_cost(r)
         norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
         return gain / cost, sv._gram / np.outer(norms, norms), a.T @ a
 
@@ -738,6 +757,80 @@ class AutoGenerator:
         if kept:
             log.info("replaced %d weak shapes by what the shapes missed", kept)
         return kept
+
+    def merge_pairs(self, rounds: int = PAIR_MERGE_ROUNDS) -> list[str]:
+        """Merge pairs of generated shapes that split one motion (:data:`PAIR_MERGE_ROUNDS`).
+
+        Each try takes the generated shape of least worth (:meth:`shape_worth`) and the generated shape
+        of its vertex group closest to it (effective-delta cosine at least :data:`PAIR_MERGE_COS`), a
+        pair not tried yet; the closer shape becomes the strongest direction of what the two move on
+        the remembered frames (weight 1 at its 99th percentile), the weaker is removed, every shape is
+        refined :data:`PAIR_MERGE_REFINE` times, and the merge is kept if the remembered frames'
+        squared error rose by less than :data:`PAIR_MERGE_KEEP` of a shape's description cost;
+        otherwise the model is restored. Named shapes are never merged. Returns the names removed."""
+        if self.prior or self.model.n_shapes < 2 or self._buffered < 2 * self.model.n_shapes:
+            return []
+        removed: list[str] = []
+        tried: set[frozenset[str]] = set()
+        a, r = self._reservoir_fit()
+        for _ in range(rounds):
+            pair = self._merge_candidate(a, r, tried)
+            if pair is None:
+                break
+            i, j = pair
+            names = self.model.names
+            tried.add(frozenset((names[i], names[j])))
+            eff = self.model.effective_deltas().reshape(self.model.n_shapes, -1)
+            together = a[:, [i, j]] @ eff[[i, j]]  # (b, 3n): the pair's motion on every frame
+            v = _strongest_direction(together)
+            coef = together @ v
+            if -coef.min() > coef.max():  # the side the frames go further along
+                v, coef = -v, -coef
+            extent = float(np.quantile(coef, 0.99))
+            if not extent > 0:
+                continue
+            old, prev, usage = self.model, self.solver.prev, self.usage.copy()
+            w = old.group_weights[old.shape_group[i]][:, None]
+            # the delta whose effective shape (group weight times delta) is the pair's direction
+            delta = np.where(w > GROUP_WEIGHT_EPS, (extent * v).reshape(-1, 3) / np.maximum(w, GROUP_WEIGHT_EPS),
+                             0.0)
+            deltas = old.deltas.copy()
+            deltas[i] = delta
+            self._install(old.with_deltas(deltas))
+            self.solver.prev = prev
+            self.usage[i] = max(usage[i], usage[j])
+            self.remove_shapes([j])
+            self.refine(PAIR_MERGE_REFINE)
+            a_new, r_new = self._reservoir_fit()
+            rise = float(np.einsum("ij,ij->", r_new, r_new)) - float(np.einsum("ij,ij->", r, r))
+            if rise < PAIR_MERGE_KEEP * _description_cost(r):
+                removed.append(names[j])
+                a, r = a_new, r_new
+            else:
+                self._install(old)
+                self.solver.prev = prev
+                self.usage = usage
+        if removed:
+            log.info("merged %d pairs of shapes that split one motion: %s", len(removed), ", ".join(removed))
+        return removed
+
+    def _merge_candidate(self, a: NDArray[np.float64], r: NDArray[np.float64], tried: set[frozenset[str]]
+                         ) -> tuple[int, int] | None:
+        """The next pair for :meth:`merge_pairs`: (kept, removed) shape indices, or None."""
+        worth, cos, _ = self._shape_statistics((a, r))
+        generated = ~self.named()
+        groups, names = self.model.shape_group, self.model.names
+        for j in np.argsort(worth):
+            if not generated[j]:
+                continue
+            mates = np.flatnonzero(generated & (groups == groups[j]))
+            mates = mates[mates != j]
+            if not len(mates):
+                continue
+            i = int(mates[np.argmax(np.abs(cos[j, mates]))])
+            if abs(cos[j, i]) >= PAIR_MERGE_COS and frozenset((names[i], names[j])) not in tried:
+                return i, int(j)
+        return None
 
     def prune(self, rounds: int = MDL_ROUNDS) -> list[str]:
         """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`), merge
@@ -818,8 +911,9 @@ class AutoGenerator:
 
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
-        shapes that do not pay for themselves and replace weak ones where that lowers the
-        remembered frames' error (:meth:`replace_weak`), then re-base the neutral (``settings.rebase_neutral``, a
+        shapes that do not pay for themselves, replace weak ones where that lowers the
+        remembered frames' error (:meth:`replace_weak`) and merge pairs that split one motion
+        (:meth:`merge_pairs`), then re-base the neutral (``settings.rebase_neutral``, a
         model without named shapes; :meth:`rebase_neutral`); default policy only. Pruning renumbers the
         shapes: the frames are to be refitted after it."""
         if self.settings.policy == "default" and self.settings.refine_every:
@@ -827,6 +921,7 @@ class AutoGenerator:
             if prune:
                 self.pruned = self.prune()
                 self.replaced = self.replace_weak()
+                self.pruned += self.merge_pairs()
             if self.settings.rebase_neutral and not self.prior:
                 self.rebase_neutral()
 
@@ -876,6 +971,14 @@ class AutoGenerator:
             fit.upper = None if fit.upper is None else fit.upper[col]
             fit.lower = None if fit.lower is None else fit.lower[col]
         return fit
+
+
+def _description_cost(residual: NDArray[np.float64]) -> float:
+    """A shape's description cost on the remembered frames' (b, p) residuals, in squared error (cm^2):
+    (p / 2) log b nats, which is p sigma^2 log b, sigma^2 the residual's variance per coordinate."""
+    b, p = residual.shape
+    sigma2 = float(np.einsum("ij,ij->", residual, residual)) / (b * p)
+    return max(p * sigma2 * np.log(b), 1e-300)
 
 
 def _strongest_direction(rows: NDArray[np.float64]) -> NDArray[np.float64]:
