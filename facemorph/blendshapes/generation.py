@@ -733,16 +733,12 @@ class AutoGenerator:
             tried.add(self.model.names[j])
             w = self.model.group_weights[self.model.shape_group[j]]
             rg = (r.reshape(len(r), -1, 3) * w[None, :, None]).reshape(len(r), -1)
-            v = _strongest_direction(rg)
-            coef = rg @ v
-            if -coef.min() > coef.max():  # the side the frames go further along
-                v, coef = -v, -coef
-            extent = float(np.quantile(coef, 0.99))
-            if not extent > 0:
+            motion = _frames_strongest_motion(rg)
+            if motion is None:
                 continue
             old, prev = self.model, self.solver.prev
             deltas = old.deltas.copy()
-            deltas[j] = (extent * v).reshape(-1, 3)
+            deltas[j] = motion.reshape(-1, 3)
             self._install(old.with_deltas(deltas))
             self.solver.prev = prev
             self.refine(REPLACE_REFINE)
@@ -781,19 +777,13 @@ class AutoGenerator:
             names = self.model.names
             tried.add(frozenset((names[i], names[j])))
             eff = self.model.effective_deltas().reshape(self.model.n_shapes, -1)
-            together = a[:, [i, j]] @ eff[[i, j]]  # (b, 3n): the pair's motion on every frame
-            v = _strongest_direction(together)
-            coef = together @ v
-            if -coef.min() > coef.max():  # the side the frames go further along
-                v, coef = -v, -coef
-            extent = float(np.quantile(coef, 0.99))
-            if not extent > 0:
+            motion = _frames_strongest_motion(a[:, [i, j]] @ eff[[i, j]])  # of the pair's motion on every frame
+            if motion is None:
                 continue
             old, prev, usage = self.model, self.solver.prev, self.usage.copy()
             w = old.group_weights[old.shape_group[i]][:, None]
-            # the delta whose effective shape (group weight times delta) is the pair's direction
-            delta = np.where(w > GROUP_WEIGHT_EPS, (extent * v).reshape(-1, 3) / np.maximum(w, GROUP_WEIGHT_EPS),
-                             0.0)
+            # the delta whose effective shape (group weight times delta) is that motion
+            delta = np.where(w > GROUP_WEIGHT_EPS, motion.reshape(-1, 3) / np.maximum(w, GROUP_WEIGHT_EPS), 0.0)
             deltas = old.deltas.copy()
             deltas[i] = delta
             self._install(old.with_deltas(deltas))
@@ -979,6 +969,17 @@ def _description_cost(residual: NDArray[np.float64]) -> float:
     b, p = residual.shape
     sigma2 = float(np.einsum("ij,ij->", residual, residual)) / (b * p)
     return max(p * sigma2 * np.log(b), 1e-300)
+
+
+def _frames_strongest_motion(rows: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """The (p,) strongest direction of (b, p) per-frame ``rows``, on the side the frames go further
+    along, scaled to their 99th percentile along it (weight 1 there); None if they do not move."""
+    v = _strongest_direction(rows)
+    coef = rows @ v
+    if -coef.min() > coef.max():
+        v, coef = -v, -coef
+    extent = float(np.quantile(coef, 0.99))
+    return extent * v if extent > 0 else None
 
 
 def _strongest_direction(rows: NDArray[np.float64]) -> NDArray[np.float64]:
