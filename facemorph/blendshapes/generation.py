@@ -19,7 +19,7 @@ Policies
     shapes are refined, those that do not pay for themselves are removed, near-parallel ones of a
     group merged, and ones of different groups that move together joined (:data:`JOIN_COS`); then
     weak shapes are replaced by what the shapes miss, where that lowers the remembered frames' error
-    (:data:`REPLACE_ROUNDS`).
+    (:data:`REPLACE_ROUNDS`), and pairs that split one motion are merged (:data:`PAIR_MERGE_ROUNDS`).
 
 Both refit the frame after adding, so the reported weights and error include the new shapes.
 """
@@ -308,7 +308,7 @@ class AutoGenerator:
         self._rng = np.random.default_rng(self.settings.seed)
         self.refinements = 0
         self.extended = 0
-        self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`)
+        self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`, :meth:`merge_pairs`)
         self.replaced = 0  # the end of the take's kept replacement moves (:meth:`replace_weak`)
         self._reservoir_weights: NDArray[np.float64] | None = None  # the last reservoir fit's, a warm start
         #: what the last frame's generation test compared with the threshold (mm): the largest group
