@@ -11,6 +11,7 @@ from facemorph.blendshapes.generation import fit_sequence, initial_model
 from facemorph.blendshapes.groups import harmonic_groups, load_groups_toml, preset_groups
 from facemorph.blendshapes.neutral import estimate_neutral
 from facemorph.blendshapes.regularise import LIP_CONTACT_CM, LaplacianSmoother, apply_lip_contact, inner_lip_pairs
+from facemorph.blendshapes.selection import merge_pairs, prune, replace_weak, shape_worth
 from facemorph.blendshapes.solver import solve_box_qp
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import rms_mm
@@ -592,10 +593,10 @@ def test_a_shape_that_only_explains_noise_does_not_pay_for_itself(face):
     noise_shape = rng.normal(0, 0.05, (468, 3))  # a shape born of landmark noise
     w = rng.uniform(0, 1, (400, 2)) * (rng.uniform(size=(400, 2)) < 0.5)
     gen = _generator_with(face, np.concatenate([real, noise_shape[None]]), w, noise_cm=0.05)
-    worth, cos = gen.shape_worth()
+    worth, cos = shape_worth(gen)
     assert worth[:2].min() > 10 and worth[2] < 1.0  # in units of the shape's description cost
     assert np.allclose(np.diag(cos), 1.0)
-    removed = gen.prune()
+    removed = prune(gen)
     assert removed == ["s2"] and gen.model.names == ["s0", "s1"]
 
 
@@ -613,7 +614,7 @@ def test_a_mixed_shape_is_replaced_by_the_motion_the_shapes_missed(face):
     for f in truth + rng.normal(0, 0.01, truth.shape):
         gen._remember(f)
     before = gen.solver.fit_many(gen._buffer[: gen._buffered]).rms_mm
-    assert gen.replace_weak() >= 1
+    assert replace_weak(gen) >= 1
     after = gen.solver.fit_many(gen._buffer[: gen._buffered]).rms_mm
     assert gen.model.names == ["s0", "s1", "s2"] and gen.model.n_shapes == 3
     eff = gen.model.effective_deltas().reshape(3, -1)
@@ -630,7 +631,7 @@ def test_no_replacement_when_the_shapes_explain_the_frames(face):
     w = rng.uniform(0, 1, (300, 3)) * (rng.uniform(size=(300, 3)) < 0.5)
     gen = _generator_with(face, shapes, w, noise_cm=0.01)
     deltas = gen.model.deltas.copy()
-    assert gen.replace_weak() == 0
+    assert replace_weak(gen) == 0
     assert np.array_equal(gen.model.deltas, deltas)  # every refused move is undone exactly
 
 
@@ -648,7 +649,7 @@ def test_a_motion_split_between_two_shapes_is_merged_into_one(face):
     gen._buffered = gen._seen = 0
     for f in truth + rng.normal(0, 0.01, truth.shape):
         gen._remember(f)
-    removed = gen.merge_pairs()
+    removed = merge_pairs(gen)
     assert len(removed) == 1 and removed[0] in ("s2", "s3") and gen.model.n_shapes == 3
     assert gen.model.names[:2] == ["s0", "s1"]  # the other shapes keep their names and order
     eff = gen.model.effective_deltas().reshape(3, -1)
@@ -668,19 +669,19 @@ def test_no_pair_merge_between_distinct_motions(face):
     w = rng.uniform(0, 1, (300, 4)) * (rng.uniform(size=(300, 4)) < 0.5)
     gen = _generator_with(face, shapes, w, noise_cm=0.01)
     deltas = gen.model.deltas.copy()
-    assert gen.merge_pairs() == []
+    assert merge_pairs(gen) == []
     assert np.array_equal(gen.model.deltas, deltas) and gen.model.names == ["s0", "s1", "s2", "s3"]
 
 
 def test_strongest_direction_matches_the_svd():
-    from facemorph.blendshapes.generation import _strongest_direction
+    from facemorph.blendshapes.selection import strongest_direction
 
     rng = np.random.default_rng(13)
     u, _ = np.linalg.qr(rng.normal(size=(200, 5)))
     v, _ = np.linalg.qr(rng.normal(size=(60, 5)))
     rows = (u * [10.0, 5, 2, 1, 0.5]) @ v.T + 1e-3 * rng.normal(size=(200, 60))
     ref = np.linalg.svd(rows, full_matrices=False)[2][0]
-    assert abs(float(_strongest_direction(rows) @ ref)) > 1 - 1e-9
+    assert abs(float(strongest_direction(rows) @ ref)) > 1 - 1e-9
 
 
 def test_parallel_shapes_are_merged_and_the_rest_kept(face):
@@ -690,7 +691,7 @@ def test_parallel_shapes_are_merged_and_the_rest_kept(face):
     twin = 0.5 * jaw + rng.normal(0, 1e-3, jaw.shape)  # the same motion again (cosine ~1)
     w = rng.uniform(0, 1, (400, 3)) * (rng.uniform(size=(400, 3)) < 0.5)
     gen = _generator_with(face, np.stack([jaw, smile, twin]), w, noise_cm=0.02)
-    removed = gen.prune()
+    removed = prune(gen)
     assert len(removed) == 1 and removed[0] in ("s0", "s2") and "s1" in gen.model.names
     # what is left still explains the frames (the survivor absorbed its twin)
     x = gen._buffer[: gen._buffered]
@@ -717,7 +718,7 @@ def test_shapes_that_move_together_across_groups_are_joined(face):
     truth = face.vertices + w[:, 0, None, None] * (motion[0] + motion[1]) + w[:, 1, None, None] * motion[2]
     for f in truth + rng.normal(0, 0.02, truth.shape):
         gen._remember(f)
-    removed = gen.prune()
+    removed = prune(gen)
     m = gen.model
     assert m.group_names == [*base.group_names, JOINED_GROUP] and np.allclose(m.group_weights[-1], 1.0)
     assert len(removed) == 1 and m.n_shapes == 2 and "brow_l" in m.names
@@ -803,7 +804,7 @@ def test_named_shapes_are_never_pruned(face):
                                                                           "mouthClose": idle})
     for f in face.vertices + w[:, :, None] * fields["jaw_open"][None] + rng.normal(0, 0.05, (300, 468, 3)):
         gen._remember(f)
-    assert gen.prune() == [] and gen.model.names == ["jawOpen", "mouthClose"]
+    assert prune(gen) == [] and gen.model.names == ["jawOpen", "mouthClose"]
 
 
 def test_autogen_weights_follow_the_pruned_model():

@@ -5,6 +5,7 @@
 - :mod:`~facemorph.blendshapes.groups`: soft vertex groups (presets and TOML);
 - :mod:`~facemorph.blendshapes.regularise`: Laplacian smoothing of new shapes (libigl);
 - :mod:`~facemorph.blendshapes.generation`: automatic generation policies and the online loop;
+- :mod:`~facemorph.blendshapes.selection`: which generated shapes a take keeps (its end-of-take moves);
 - :mod:`~facemorph.blendshapes.neutral`: robust neutral estimation.
 """
 

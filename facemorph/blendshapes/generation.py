@@ -16,10 +16,10 @@ Policies
     Frames whose error is implausibly large (``max_plausible_mm``: tracking failure, occlusion) never
     create shapes. At ``max_shapes`` the least-used shape is pruned to make room, or the frame is
     skipped when every shape is in use. At the end of a take (:meth:`AutoGenerator.finish`) the
-    shapes are refined, those that do not pay for themselves are removed, near-parallel ones of a
-    group merged, and ones of different groups that move together joined (:data:`JOIN_COS`); then
-    weak shapes are replaced by what the shapes miss, where that lowers the remembered frames' error
-    (:data:`REPLACE_ROUNDS`), and pairs that split one motion are merged (:data:`PAIR_MERGE_ROUNDS`).
+    shapes are refined, and :mod:`.selection` chooses which the model keeps: those that do not pay
+    for themselves are removed, near-parallel ones of a group merged, ones of different groups that
+    move together joined; weak shapes are replaced by what the shapes miss, and pairs that split one
+    motion are merged, where the remembered frames say so.
 
 Both refit the frame after adding, so the reported weights and error include the new shapes.
 """
@@ -50,70 +50,6 @@ EXTEND_COS = 0.7
 #: Refinement rounds at the end of a take (online rounds are 1 every ``refine_every`` frames): the
 #: alternation has converged by 6 on benchmarks/blendshapes.py (3: +0.5% held-out RMS, 12: the same).
 FINAL_REFINE_ITERATIONS = 6
-#: A generated shape is kept only when it pays for itself (minimum description length). Removing shape
-#: j raises the reservoir's sum of squared errors by about dSSE_j = sum_t a_tj^2 / (H^-1)_jj (the
-#: least-squares increase, the other shapes compensating); describing it costs (p / 2) log T nats for
-#: its p = 3n coordinates over T frames, which is p sigma^2 log T in squared error, sigma^2 the
-#: residual's variance per coordinate (the noise). A shape is kept when dSSE_j >= MDL_KEEP * cost.
-#: benchmarks/blendshapes.py, two draws of the synthetic sets (--seeds 0,1; shapes for the true 53 and
-#: 35, x PCA bound): at 1.0 ict 58 / 58 (0.955 / 0.890x), ict-sparse 39 / 54 (0.990 / 0.955x: 1.54x the
-#: true count on seed 1); at 1.5 ict 50 / 50 (0.974 / 0.906x), ict-sparse 30 / 45 (0.992 / 0.972x, at
-#: most 1.29x the count); at 2.0 ict 39 (1.035x) and ict-sparse 28 (1.016x) on seed 0, over the bound.
-#: A third draw (seed 2) meets neither bound at either value: at 1.0 ict 56 (1.022x), ict-sparse 54
-#: (1.54x the count, 0.966x); at 1.5 ict 46 (1.03x), ict-sparse 48 (1.37x, 0.98x). The clips' counts
-#: do not move (growth sets them there).
-MDL_KEEP = 1.5
-#: Pruning rounds at the end of a take: each removes the weaker half of the shapes under MDL_KEEP
-#: (removing one changes what the others are worth) and refines the rest MDL_REFINE times.
-MDL_ROUNDS = 8
-MDL_REFINE = 2
-#: Two shapes of one group whose effective deltas have at least this cosine are one motion: the one
-#: the frames use less is removed, and the refinement lets the other absorb it.
-MERGE_COS = 0.95
-#: Generated shapes of different vertex groups whose weights move together on the remembered frames
-#: (cosine of their weight columns at least this) are one motion that the groups split: at the end of
-#: a take they are joined into one shape, the sum of their effective deltas, in the JOINED_GROUP
-#: (weight 1 on every vertex), and refined. benchmarks/blendshapes.py (held-out RMS, shapes, x PCA):
-#: d3 0.745 mm with 25 (1.19x) -> 0.753 with 18 (1.11x), d9 1.240 with 18 (1.59x) -> 1.239 with 16
-#: (1.44x); the synthetic sets' shapes move independently and none is joined. At 0.9 d3's RMS rose
-#: to 0.890 mm; at 0.97 d9 joined nothing.
-JOIN_COS = 0.95
-#: Replacement moves at the end of a take (:meth:`AutoGenerator.replace_weak`), after the pruning: the
-#: least-worth generated shape not yet tried is replaced by the strongest direction of what the shapes
-#: leave on the remembered frames (its group's part), refined REPLACE_REFINE times, and kept only if
-#: the remembered frames' error drops. Growth adds each shape from one frame's residual, so a late
-#: shape is often a mix of motions the others half cover; the alternation alone does not leave that
-#: local optimum. benchmarks/blendshapes.py (x PCA bound, 0 -> 12 moves; README "Replacement
-#: moves"): ict seed 2 1.029 -> 0.986, ict-sparse 0.992 -> 0.972, ict-sparse seed 2 0.978 -> 0.952,
-#: d9 1.389 -> 1.258 (held-out RMS 1.217 -> 1.108 mm), ict 0.974 -> 0.978, seed 1 0.906 / 0.972 ->
-#: 0.917 / 0.976, d3 1.058 -> 1.077 at the same RMS (its re-based neutral moves the bound), W040
-#: unchanged; the counts do not move. 1.1-1.5 s at the end of a 1000-frame take with 50 shapes.
-REPLACE_ROUNDS = 12
-REPLACE_REFINE = 2
-#: Pair merges at the end of a take (:meth:`AutoGenerator.merge_pairs`), after the replacement moves:
-#: up to PAIR_MERGE_ROUNDS times the generated shape of least worth not tried yet and its closest
-#: shape of the same vertex group (effective-delta cosine at least PAIR_MERGE_COS) become one shape,
-#: the strongest direction of what the two move together on the remembered frames, refined
-#: PAIR_MERGE_REFINE times; the merge is kept if the remembered frames' squared error rose by less
-#: than PAIR_MERGE_KEEP of a shape's description cost (the MDL cost of :data:`MDL_KEEP`). At 0.5 that
-#: is, at 1000 remembered frames, Mallows' Cp for one whole-face shape fewer (2 (T + p) sigma^2: its T
-#: weights and p coordinates fitted to noise). Growth leaves pairs that split one motion between them,
-#: which pruning (one shape at a time, by its Hessian worth) keeps. benchmarks/blendshapes.py over five
-#: draws (README "Pair merges"): ict-sparse seed 2 48 -> 42 shapes (1.37 -> 1.20x the true count),
-#: seed 3 47 -> 41 (1.34 -> 1.17x), every draw under the PCA bound, held-out RMS equal or lower on all
-#: ten synthetic sets; the clips merge nothing. At 1.5, or at 0.5 with 16 or 40 tries, ict and ict
-#: seed 2 went over the bound (up to 1.03x); Cp with the group's own coordinates merged too little
-#: (ict-sparse seed 2 47 shapes).
-PAIR_MERGE_ROUNDS = 12
-PAIR_MERGE_REFINE = 2
-PAIR_MERGE_KEEP = 0.5
-PAIR_MERGE_COS = 0.3
-#: A vertex-group weight below this holds no delta (the merged delta is its effective shape divided
-#: by the weight, which would blow up noise where the group fades out).
-GROUP_WEIGHT_EPS = 1e-3
-#: Relative tolerance of the residual's strongest direction (ARPACK's Lanczos; 30 power iterations
-#: instead were up to 36 degrees off it where a group's two strongest directions are close).
-DIRECTION_TOL = 1e-8
 #: Ridge of the shape refinement toward the current shapes, relative to trace(A^T A) / k.
 REFINE_RIDGE = 1e-3
 SOURCES = ("residual", "delta")
@@ -308,8 +244,8 @@ class AutoGenerator:
         self._rng = np.random.default_rng(self.settings.seed)
         self.refinements = 0
         self.extended = 0
-        self.pruned: list[str] = []  # the shapes the end of the take removed (:meth:`prune`, :meth:`merge_pairs`)
-        self.replaced = 0  # the end of the take's kept replacement moves (:meth:`replace_weak`)
+        self.pruned: list[str] = []  # the shapes the end of the take removed (.selection's prune and merge_pairs)
+        self.replaced = 0  # the end of the take's kept replacement moves (.selection.replace_weak)
         self._reservoir_weights: NDArray[np.float64] | None = None  # the last reservoir fit's, a warm start
         #: what the last frame's generation test compared with the threshold (mm): the largest group
         #: RMS of the regularised residual (default policy), or the frame RMS (paper policy); NaN for
@@ -370,6 +306,13 @@ class AutoGenerator:
             self.solver.prev = prev[: model.n_shapes] if len(prev) >= model.n_shapes else np.zeros(model.n_shapes)
         self.usage = np.concatenate([self.usage, np.full(model.n_shapes - len(self.usage), 1.0)])[: model.n_shapes]
         self.model = model
+
+    def set_model(self, model: BlendshapeModel, warm_start: NDArray[np.float64] | None = None) -> None:
+        """Put ``model`` (the same shapes, changed) in place of the current one; the solver follows and
+        keeps its warm start (the last fit's weights), or takes ``warm_start`` (k,) instead."""
+        prev = self.solver.prev if warm_start is None else warm_start
+        self._install(model)
+        self.solver.prev = prev
 
     def add_shape(self, delta: NDArray[np.float64], group: int, name: str | None = None,
                   at: int | None = None) -> None:
@@ -543,9 +486,7 @@ class AutoGenerator:
             g = wv[:, :, None] * wv[:, None, :] * ata + np.diag(ridge)
             rhs = wv[:, :, None] * atx.transpose(1, 0, 2) + ridge[None, :, None] * anchor.transpose(1, 0, 2)
             deltas = np.linalg.solve(g, rhs).transpose(1, 0, 2)
-            prev = self.solver.prev
-            self._install(self.model.with_deltas(deltas))
-            self.solver.prev = prev
+            self.set_model(self.model.with_deltas(deltas))
         self.refinements += 1
 
     def step(self, frame: NDArray[np.float64], index: int = -1, grow: bool = True,
@@ -625,7 +566,7 @@ class AutoGenerator:
             eff = gw[over].sum(axis=0)[:, None] * d
             if self._novelty(eff) < s.novelty or not self._make_room():
                 return 0
-            self.add_shape(eff, self._joined_group_index(), at=self._index)
+            self.add_shape(eff, self.joined_group_index(), at=self._index)
             return 1
         n = 0
         for g in over[np.argsort(-signal_mm[over])]:
@@ -663,35 +604,16 @@ class AutoGenerator:
             return False
         deltas = self.model.deltas.copy()
         deltas[sat[j]] += missed
-        prev = self.solver.prev
-        self._install(self.model.with_deltas(deltas))
-        self.solver.prev = prev
+        self.set_model(self.model.with_deltas(deltas))
         self.extended += 1
         return True
 
-    def shape_worth(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """What each shape is worth on the remembered frames, in units of its description cost
-        (:data:`MDL_KEEP`), and the (k, k) cosines between the effective shapes (M-weighted)."""
-        worth, cos, _ = self._shape_statistics()
-        return worth, cos
+    @property
+    def n_remembered(self) -> int:
+        """How many frames the reservoir holds (at most ``settings.buffer_frames``)."""
+        return self._buffered
 
-    def _shape_statistics(self, fit: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-                          ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """:meth:`shape_worth`, and the (k, k) Gram matrix of the shapes' weights on the remembered
-        frames (A^T A: how much each moves, and with which others); ``fit``: the current model's
-        :meth:`_reservoir_fit`, if already made."""
-        k = self.model.n_shapes
-        if k == 0 or self._buffered < 2:
-            return np.full(k, np.inf), np.zeros((k, k)), np.zeros((k, k))
-        sv = self.solver
-        a, r = self._reservoir_fit() if fit is None else fit
-        h_inv = np.linalg.inv(sv.hessian())
-        gain = (a**2).sum(axis=0) / np.maximum(np.diag(h_inv), 1e-300)
-        cost = _description_cost(r)
-        norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
-        return gain / cost, sv._gram / np.outer(norms, norms), a.T @ a
-
-    def _reservoir_fit(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def fit_remembered(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The remembered frames fitted each on its own (the refinement's weights): (b, k) weights and
         the (b, 3n) residuals, cm."""
         x = self._buffer[: self._buffered]
@@ -709,187 +631,7 @@ class AutoGenerator:
         self._reservoir_weights = a
         return a
 
-    def replace_weak(self, rounds: int = REPLACE_ROUNDS) -> int:
-        """Try replacing weak generated shapes by what the shapes miss (:data:`REPLACE_ROUNDS`).
-
-        Each move takes the generated shape of least worth (:meth:`shape_worth`) not tried yet, puts
-        in its place the strongest direction of the remembered frames' residual within its vertex
-        group (weight 1 at the residual's 99th percentile along it), refines every shape
-        :data:`REPLACE_REFINE` times and keeps the result only if the remembered frames' squared error
-        went down; otherwise the model is restored and the next-weakest is tried (a shape whose move was
-        refused is not tried again; the new shape of a kept move may be). Named shapes are never
-        replaced. Returns the moves kept."""
-        if self.prior or self.model.n_shapes == 0 or self._buffered < 2 * self.model.n_shapes:
-            return 0
-        kept, tried = 0, set()
-        a, r = self._reservoir_fit()  # the current model's: after a refused move it is again
-        for _ in range(rounds):
-            before = float(np.einsum("ij,ij->", r, r))
-            worth, _, _ = self._shape_statistics((a, r))
-            untried = [int(j) for j in np.argsort(worth) if self.model.names[j] not in tried]
-            if not untried:
-                break
-            j = untried[0]
-            tried.add(self.model.names[j])
-            w = self.model.group_weights[self.model.shape_group[j]]
-            rg = (r.reshape(len(r), -1, 3) * w[None, :, None]).reshape(len(r), -1)
-            motion = _frames_strongest_motion(rg)
-            if motion is None:
-                continue
-            old, prev = self.model, self.solver.prev
-            deltas = old.deltas.copy()
-            deltas[j] = motion.reshape(-1, 3)
-            self._install(old.with_deltas(deltas))
-            self.solver.prev = prev
-            self.refine(REPLACE_REFINE)
-            a_new, r_new = self._reservoir_fit()
-            if float(np.einsum("ij,ij->", r_new, r_new)) < before:
-                kept += 1
-                a, r = a_new, r_new
-                tried.discard(self.model.names[j])  # the new shape may be replaced in its turn
-            else:
-                self._install(old)
-                self.solver.prev = prev
-        if kept:
-            log.info("replaced %d weak shapes by what the shapes missed", kept)
-        return kept
-
-    def merge_pairs(self, rounds: int = PAIR_MERGE_ROUNDS) -> list[str]:
-        """Merge pairs of generated shapes that split one motion (:data:`PAIR_MERGE_ROUNDS`).
-
-        Each try takes the generated shape of least worth (:meth:`shape_worth`) and the generated shape
-        of its vertex group closest to it (effective-delta cosine at least :data:`PAIR_MERGE_COS`), a
-        pair not tried yet; the closer shape becomes the strongest direction of what the two move on
-        the remembered frames (weight 1 at its 99th percentile), the weaker is removed, every shape is
-        refined :data:`PAIR_MERGE_REFINE` times, and the merge is kept if the remembered frames'
-        squared error rose by less than :data:`PAIR_MERGE_KEEP` of a shape's description cost;
-        otherwise the model is restored. Named shapes are never merged. Returns the names removed."""
-        if self.prior or self.model.n_shapes < 2 or self._buffered < 2 * self.model.n_shapes:
-            return []
-        removed: list[str] = []
-        tried: set[frozenset[str]] = set()
-        a, r = self._reservoir_fit()
-        for _ in range(rounds):
-            pair = self._merge_candidate(a, r, tried)
-            if pair is None:
-                break
-            i, j = pair
-            names = self.model.names
-            tried.add(frozenset((names[i], names[j])))
-            eff = self.model.effective_deltas().reshape(self.model.n_shapes, -1)
-            motion = _frames_strongest_motion(a[:, [i, j]] @ eff[[i, j]])  # of the pair's motion on every frame
-            if motion is None:
-                continue
-            old, prev, usage = self.model, self.solver.prev, self.usage.copy()
-            w = old.group_weights[old.shape_group[i]][:, None]
-            # the delta whose effective shape (group weight times delta) is that motion
-            delta = np.where(w > GROUP_WEIGHT_EPS, motion.reshape(-1, 3) / np.maximum(w, GROUP_WEIGHT_EPS), 0.0)
-            deltas = old.deltas.copy()
-            deltas[i] = delta
-            self._install(old.with_deltas(deltas))
-            self.solver.prev = prev
-            self.usage[i] = max(usage[i], usage[j])
-            self.remove_shapes([j])
-            self.refine(PAIR_MERGE_REFINE)
-            a_new, r_new = self._reservoir_fit()
-            rise = float(np.einsum("ij,ij->", r_new, r_new)) - float(np.einsum("ij,ij->", r, r))
-            if rise < PAIR_MERGE_KEEP * _description_cost(r):
-                removed.append(names[j])
-                a, r = a_new, r_new
-            else:
-                self._install(old)
-                self.solver.prev = prev
-                self.usage = usage
-        if removed:
-            log.info("merged %d pairs of shapes that split one motion: %s", len(removed), ", ".join(removed))
-        return removed
-
-    def _merge_candidate(self, a: NDArray[np.float64], r: NDArray[np.float64], tried: set[frozenset[str]]
-                         ) -> tuple[int, int] | None:
-        """The next pair for :meth:`merge_pairs`: (kept, removed) shape indices, or None."""
-        worth, cos, _ = self._shape_statistics((a, r))
-        generated = ~self.named()
-        groups, names = self.model.shape_group, self.model.names
-        for j in np.argsort(worth):
-            if not generated[j]:
-                continue
-            mates = np.flatnonzero(generated & (groups == groups[j]))
-            mates = mates[mates != j]
-            if not len(mates):
-                continue
-            i = int(mates[np.argmax(np.abs(cos[j, mates]))])
-            if abs(cos[j, i]) >= PAIR_MERGE_COS and frozenset((names[i], names[j])) not in tried:
-                return i, int(j)
-        return None
-
-    def prune(self, rounds: int = MDL_ROUNDS) -> list[str]:
-        """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`), merge
-        near-parallel ones of one group (:data:`MERGE_COS`) and join those of different groups that
-        move together (:data:`JOIN_COS`), refining the rest after each round; named shapes stay.
-        Returns the names removed (a joined set keeps its first shape's name)."""
-        removed: list[str] = []
-        for _ in range(rounds):
-            worth, cos, weight_gram = self._shape_statistics()
-            generated = ~self.named()
-            weak = np.flatnonzero(generated & (worth < MDL_KEEP))
-            drop = set(weak[np.argsort(worth[weak])][: max(1, len(weak) // 2)].tolist()) if len(weak) else set()
-            same = self.model.shape_group[:, None] == self.model.shape_group[None, :]
-            for i, j in zip(*np.nonzero(np.triu(np.abs(cos) >= MERGE_COS, 1) & same), strict=True):
-                if generated[i] and generated[j] and not drop & {int(i), int(j)}:
-                    drop.add(int(i) if worth[i] < worth[j] else int(j))
-            joins = self._joins(weight_gram, generated, drop)
-            if not drop and not joins:
-                break
-            removed += [self.model.names[j] for j in sorted(drop)]
-            removed += [self.model.names[j] for c in joins for j in c[1:]]
-            self._join_and_remove(joins, drop)
-            self.refine(MDL_REFINE)
-        if removed:
-            log.info("removed %d shapes (unpaid for, merged or joined): %s", len(removed), ", ".join(removed))
-        return removed
-
-    def _joins(self, weight_gram: NDArray[np.float64], generated: NDArray[np.bool_], drop: set[int]
-               ) -> list[list[int]]:
-        """Sets of generated shapes, each from a different generation group, whose weights pairwise move
-        together (:data:`JOIN_COS`); each set starts with its most-used shape, whose name it keeps."""
-        groups = self.model.shape_group
-        moved = np.sqrt(np.maximum(np.diag(weight_gram), 1e-300))
-        together = weight_gram / np.outer(moved, moved)
-        allowed = set(self._generation_groups())
-        free = [int(j) for j in np.argsort(-moved) if generated[j] and j not in drop and groups[j] in allowed]
-        taken: set[int] = set()
-        out = []
-        for i in free:
-            if i in taken:
-                continue
-            members = [i]
-            for j in free:
-                if j not in taken and groups[j] not in {groups[m] for m in members} \
-                        and all(together[j, m] >= JOIN_COS for m in members):
-                    members.append(j)
-            if len(members) > 1:
-                taken.update(members)
-                out.append(members)
-        return out
-
-    def _join_and_remove(self, joins: list[list[int]], drop: set[int]) -> None:
-        """Replace each set in ``joins`` by one shape in the joined group (the sum of their effective
-        deltas, so the model's motion is unchanged), and delete the shapes in ``drop``."""
-        if joins:
-            g = self._joined_group_index()
-            model = self.model
-            eff = model.effective_deltas()
-            deltas, groups = model.deltas.copy(), model.shape_group.copy()
-            for members in joins:
-                deltas[members[0]] = eff[members].sum(axis=0)
-                groups[members[0]] = g
-                self.usage[members[0]] = self.usage[members].max()
-            log.info("joined shapes that move together across vertex groups: %s",
-                     "; ".join(" + ".join(model.names[j] for j in c) for c in joins))
-            self._install(replace(model, deltas=deltas, shape_group=groups))
-        self.remove_shapes(sorted(drop | {j for c in joins for j in c[1:]}))
-
-    def _joined_group_index(self) -> int:
+    def joined_group_index(self) -> int:
         """The joined group's index (:data:`JOINED_GROUP`), made on first use: weight 1 on every vertex."""
         g = joined_group(self.model)
         if g is None:
@@ -902,16 +644,20 @@ class AutoGenerator:
     def finish(self, iterations: int = FINAL_REFINE_ITERATIONS, prune: bool = True) -> None:
         """End of a take: refine every shape on the remembered frames, then (``prune``) remove the
         shapes that do not pay for themselves, replace weak ones where that lowers the
-        remembered frames' error (:meth:`replace_weak`) and merge pairs that split one motion
-        (:meth:`merge_pairs`), then re-base the neutral (``settings.rebase_neutral``, a
-        model without named shapes; :meth:`rebase_neutral`); default policy only. Pruning renumbers the
-        shapes: the frames are to be refitted after it."""
+        remembered frames' error and merge pairs that split one motion (:mod:`.selection`: its
+        :func:`~.selection.prune`, :func:`~.selection.replace_weak`, :func:`~.selection.merge_pairs`),
+        then re-base the neutral (``settings.rebase_neutral``, a model without named shapes;
+        :meth:`rebase_neutral`); default policy only. Pruning renumbers the shapes: the frames are to
+        be refitted after it."""
+        # the selection moves work on a generator: imported here, so the two modules stay acyclic
+        from .selection import merge_pairs, prune, replace_weak
+
         if self.settings.policy == "default" and self.settings.refine_every:
             self.refine(iterations)
             if prune:
-                self.pruned = self.prune()
-                self.replaced = self.replace_weak()
-                self.pruned += self.merge_pairs()
+                self.pruned = prune(self)
+                self.replaced = replace_weak(self)
+                self.pruned += merge_pairs(self)
             if self.settings.rebase_neutral and not self.prior:
                 self.rebase_neutral()
 
@@ -938,9 +684,7 @@ class AutoGenerator:
             return c
         model = self.model
         neutral = model.neutral + np.einsum("k,knc->nc", c, model.effective_deltas())
-        prev = self.solver.prev
-        self._install(replace(model, neutral=neutral, deltas=model.deltas * (1.0 - c)[:, None, None]))
-        self.solver.prev = prev
+        self.set_model(replace(model, neutral=neutral, deltas=model.deltas * (1.0 - c)[:, None, None]))
         moved = np.flatnonzero(c)
         log.info("neutral re-based along %d generated shapes (%s), %.3g mm RMS", len(moved),
                  ", ".join(f"{model.names[j]} {c[j]:.2f}" for j in moved[:8]) + (" ..." if len(moved) > 8 else ""),
@@ -961,39 +705,6 @@ class AutoGenerator:
             fit.upper = None if fit.upper is None else fit.upper[col]
             fit.lower = None if fit.lower is None else fit.lower[col]
         return fit
-
-
-def _description_cost(residual: NDArray[np.float64]) -> float:
-    """A shape's description cost on the remembered frames' (b, p) residuals, in squared error (cm^2):
-    (p / 2) log b nats, which is p sigma^2 log b, sigma^2 the residual's variance per coordinate."""
-    b, p = residual.shape
-    sigma2 = float(np.einsum("ij,ij->", residual, residual)) / (b * p)
-    return max(p * sigma2 * np.log(b), 1e-300)
-
-
-def _frames_strongest_motion(rows: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    """The (p,) strongest direction of (b, p) per-frame ``rows``, on the side the frames go further
-    along, scaled to their 99th percentile along it (weight 1 there); None if they do not move."""
-    v = _strongest_direction(rows)
-    coef = rows @ v
-    if -coef.min() > coef.max():
-        v, coef = -v, -coef
-    extent = float(np.quantile(coef, 0.99))
-    return extent * v if extent > 0 else None
-
-
-def _strongest_direction(rows: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The unit (p,) right singular vector of (b, p) ``rows`` with the largest singular value (its
-    sign arbitrary): Lanczos (ARPACK, from a fixed start: deterministic) rather than a full SVD."""
-    from scipy.sparse.linalg import svds
-
-    if min(rows.shape) < 3:  # ARPACK needs k < min(shape); tiny cases take the dense SVD
-        return np.linalg.svd(rows, full_matrices=False)[2][0]
-    start = rows[int(np.argmax(np.einsum("ij,ij->i", rows, rows)))]  # the largest row
-    if rows.shape[0] <= rows.shape[1]:  # ARPACK iterates on the smaller side, and starts there
-        start = rows @ start
-    _, _, vt = svds(rows, k=1, v0=start, tol=DIRECTION_TOL, solver="arpack")
-    return vt[0]
 
 
 def _collect(gen: AutoGenerator, frames: NDArray[np.float64], grow: bool) -> SequenceFit:

@@ -24,7 +24,7 @@ from ..canonical import NUM_VERTICES, load_canonical_face
 from ..tomlfile import read_toml
 
 PRESETS = ("none", "halves", "three", "five")
-#: The vertex group of shapes joined across groups (facemorph.blendshapes.generation.JOIN_COS): weight
+#: The vertex group of shapes joined across groups (facemorph.blendshapes.selection.JOIN_COS): weight
 #: 1 on every vertex; growth adds to it only a motion over several groups at once (join_growth).
 JOINED_GROUP = "joined"
 #: Group names the engine gives its own groups: the ARKit rig's (template.RIG_GROUP) and the joined
