@@ -6,9 +6,9 @@ The capture wires the stages, each a module of its own that declares what it tak
   and tongue-out scores, MediaPipe's 52 ARKit scores;
 - :mod:`~facemorph.geometry`: image landmarks -> head pose, metric mesh (468) and iris (10) in cm;
 - :mod:`~facemorph.filters`: One-Euro filtering of the metric mesh and iris together;
-- neutral calibration (:mod:`~facemorph.blendshapes.neutral`) and the eyeball centres
-  (:mod:`~facemorph.gaze`), from the first seconds;
-- :mod:`~facemorph.gaze`: iris -> per-eye yaw and pitch;
+- neutral calibration (:mod:`~facemorph.blendshapes.neutral`), from the first seconds;
+- :mod:`~facemorph.readings`: iris and MediaPipe's scores -> the gaze and the reading of the rig's
+  named shapes, against the neutral's (the eyeball centres calibrated on it);
 - :mod:`~facemorph.blendshapes.generation`: the bounded fit, growing the model by its policy;
 - :mod:`~facemorph.take`: the per-frame record, and the spill file for the final refit.
 
@@ -43,10 +43,11 @@ from .blendshapes.model import BlendshapeModel
 from .blendshapes.neutral import estimate_neutral
 from .canonical import NUM_VERTICES, load_canonical_face
 from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, IRIS_BETA, OneEuroFilter
-from .gaze import EyeModel, calibrate_eyes, gaze_angles
+from .gaze import EyeModel
 from .geometry import DEFAULT_VERTICAL_FOV_DEG, NUM_WITH_IRIS, FaceGeometry
 from .landmark_stage import LandmarkPacket, LandmarkStage
 from .occlusion import COVERED_TEXTURE_RATIO, mouth_texture
+from .readings import RigReadings
 from .session import Session
 from .sources import Frame, FrameSource, open_source
 from .take import FrameStore, TakeRows
@@ -54,8 +55,6 @@ from .validation import check_vertices
 
 NUM_LANDMARKS = NUM_WITH_IRIS
 RIGS = ("arkit", "none")
-#: An eye whose eyeBlink score passes this is closing: its gaze is held (see Capture._open_eye_gaze).
-BLINK_GATE = 0.4
 #: Capture._relaxed: the named shapes whose expression on the neutral is taken out, and the reading
 #: under which it is left alone (noise).
 RELAXED_PREFIXES = ("mouth", "jaw", "cheek", "nose")
@@ -215,14 +214,10 @@ class Capture:
         self.stats = CaptureStats()
         self.geometry: FaceGeometry | None = None
         self.generator: AutoGenerator | None = None
-        self.eyes: EyeModel | None = None
-        self.gaze_rest: NDArray[np.float64] | None = None  # the neutral's gaze (2, 2) rad: eyeLook's zero
-        self.arkit_rest: NDArray[np.float64] | None = None  # MediaPipe's scores on the neutral (52,): their zero
-        self._open_gaze: NDArray[np.float64] | None = None  # each eye's gaze when it was last open
+        self.readings = RigReadings()  # the gaze and the named shapes' readings, and their calibration
         self.neutral_frames = np.zeros(0, np.int64)
         # (row, image landmarks, t, mouth texture) of the frames before the neutral
         self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
-        self._scored: tuple | None = None  # (generator key, scored names, their ARKit indices): named_target
         self._rows = TakeRows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
@@ -278,11 +273,11 @@ class Capture:
         self._start_generator(s.model)
         self.generator.added_at = [int(i) for i in s.added_at]
         if s.eye_centres is not None and np.isfinite(s.eye_centres).all():
-            self.eyes = EyeModel(np.asarray(s.eye_centres, np.float64))
+            self.readings.eyes = EyeModel(np.asarray(s.eye_centres, np.float64))
         if s.gaze_rest is not None:
-            self.gaze_rest = np.asarray(s.gaze_rest, np.float64)
+            self.readings.gaze_rest = np.asarray(s.gaze_rest, np.float64)
         if s.arkit_rest is not None:
-            self.arkit_rest = np.asarray(s.arkit_rest, np.float64)
+            self.readings.arkit_rest = np.asarray(s.arkit_rest, np.float64)
         if s.landmarks is not None:
             self._landmarks = list(s.landmarks)
 
@@ -311,7 +306,7 @@ class Capture:
         from .landmarks.arkit import ARKIT_NAMES
 
         shift = np.zeros_like(model.neutral)
-        rest = self.arkit_rest.copy()
+        rest = self.readings.arkit_rest.copy()
         taken = []
         for name, delta in prior.items():
             j = ARKIT_NAMES.index(name) if name in ARKIT_NAMES else None
@@ -319,11 +314,11 @@ class Capture:
                 continue
             shift += rest[j] * delta
             rest[j] = 0.0
-            taken.append(f"{name} {self.arkit_rest[j]:.2f}")
+            taken.append(f"{name} {self.readings.arkit_rest[j]:.2f}")
         if not taken:
             return model, prior
         log.info("neutral relaxed: %s (MediaPipe's reading of the neutral frames)", ", ".join(taken))
-        self.arkit_rest = rest
+        self.readings.arkit_rest = rest
         return replace(model, neutral=model.neutral - shift), prior
 
     def _start_generator(self, model: BlendshapeModel, prior: dict | None = None) -> None:
@@ -405,31 +400,6 @@ class Capture:
         """The mouth looks covered (facemorph.occlusion); False when unknown (NaN)."""
         return bool(texture < COVERED_TEXTURE_RATIO * self._texture_ref)
 
-    def named_target(self, arkit: NDArray[np.float32] | None, gaze: NDArray[np.floating] | None) -> dict | None:
-        """A frame's reading of the rig's named shapes (name -> weight): MediaPipe's score for each,
-        and for the eyeLook shapes the gaze (facemorph.gaze.eye_look); None without a rig."""
-        from .gaze import eye_look
-        from .landmarks.arkit import ARKIT_NAMES
-
-        gen = self.generator
-        if gen is None or not gen.prior:
-            return None
-        key = (id(gen.prior), gen.driven)
-        if self._scored is None or self._scored[0] != key:  # the scored names (not the gaze-driven ones)
-            names = [n for n in gen.prior if n in ARKIT_NAMES and n not in gen.driven]
-            self._scored = (key, names, np.array([ARKIT_NAMES.index(n) for n in names], np.int64))
-        _, names, index = self._scored
-        out: dict[str, float] = {}
-        if arkit is not None and np.isfinite(arkit).all():
-            # MediaPipe reads a face against a generic neutral, the rig against this person's: its
-            # scores are taken relative to what it reads on the neutral, (s - s0) / (1 - s0)
-            rest = self.arkit_rest[index] if self.arkit_rest is not None else np.zeros(len(index))
-            rel = np.clip((np.asarray(arkit, np.float64)[index] - rest) / np.maximum(1.0 - rest, 1e-3), 0.0, 1.0)
-            out = dict(zip(names, rel.tolist(), strict=True))
-        if gaze is not None and self.gaze_rest is not None:
-            out.update(eye_look(gaze, self.gaze_rest))
-        return out
-
     def _fit(self, metric: NDArray[np.float64], iris: NDArray[np.float64], pose: NDArray[np.float64], t: float,
              row: int | None = None, texture: float | None = None, arkit: NDArray[np.float32] | None = None) -> int:
         gen = self.generator
@@ -439,8 +409,9 @@ class Capture:
         # the first frames of a track come from the detector's box, not the landmarks' own region,
         # and jump while it settles (~2x the frame-to-frame motion): they are fitted but grow nothing
         settled = self.filter.samples > TRACK_SETTLE_FRAMES
-        gaze = self._open_eye_gaze(gaze_angles(iris, self.eyes), arkit) if self.eyes is not None else None
-        res = gen.step(metric, index, grow=settled and not covered, named_target=self.named_target(arkit, gaze))
+        gaze = self.readings.gaze(iris, arkit)
+        res = gen.step(metric, index, grow=settled and not covered,
+                       named_target=self.readings.named_target(gen, arkit, gaze))
         self.last_metric, self.last_fit, self.last_iris, self.last_pose = metric, res, iris, pose
         if row is None:
             row = self._record(t, True, res, pose)
@@ -458,32 +429,6 @@ class Capture:
             self._metric_rows.append(row)
         return row
 
-    def _open_eye_gaze(self, gaze: NDArray[np.float64], arkit: NDArray[np.float32] | None) -> NDArray[np.float64]:
-        """The gaze with each closing eye's held at its last open value: under a closing lid the network
-        places the iris by guess (it follows the lid down), so an eye whose blink score passes
-        :data:`BLINK_GATE` keeps the gaze it had."""
-        from .landmarks.arkit import ARKIT_NAMES
-
-        out = np.array(gaze, np.float64)
-        if arkit is None or not np.isfinite(arkit).all():
-            return out
-        if self._open_gaze is None:
-            self._open_gaze = out.copy()
-        for e, side in enumerate(("Left", "Right")):
-            if arkit[ARKIT_NAMES.index(f"eyeBlink{side}")] > BLINK_GATE:
-                out[e] = self._open_gaze[e]
-            else:
-                self._open_gaze[e] = out[e]
-        return out
-
-    def _calibrate_eyes(self, iris: NDArray[np.float64], pose: NDArray[np.float64]) -> None:
-        """Eyeball centres from frames where the subject looks at the camera (facemorph.gaze), and the
-        rest gaze there (the eyeLook shapes' zero)."""
-        ok = np.isfinite(iris).all(axis=(1, 2))
-        if ok.any():
-            self.eyes = calibrate_eyes(iris[ok], pose[ok])
-            self.gaze_rest = np.median(gaze_angles(iris[ok], self.eyes), axis=0)
-
     def set_neutral(self, metric: NDArray[np.float64]) -> None:
         """Start over from ``metric`` (468, 3) cm as the neutral: the model's shapes are dropped (the
         studio's "set neutral now"); frames already recorded keep their old weights. The eyes are
@@ -494,7 +439,7 @@ class Capture:
         self._texture_ref = self._texture
         self._start_generator(model, prior)
         if self.last_iris is not None and self.last_pose is not None:
-            self._calibrate_eyes(self.last_iris[None], self.last_pose[None])
+            self.readings.calibrate_eyes(self.last_iris[None], self.last_pose[None])
         self.neutral_frames = np.array([len(self._rows) - 1], np.int64)
         if self._store is not None:  # old frames were fitted against another neutral: no refit for them
             self._store.close()
@@ -532,26 +477,24 @@ class Capture:
             used = np.array([self._pending[i][0] for i in used_local], np.int64)
         self.neutral_frames = used
         rows = np.array([p[0] for p in self._pending])
-        if self.arkit_rest is None:  # MediaPipe's reading of the neutral frames: its scores' zero
-            scores = self._rows.get("arkit", used if len(used) else rows)
-            ok = np.isfinite(scores).all(axis=1)
-            if ok.any():
-                self.arkit_rest = np.median(scores[ok], axis=0).astype(np.float64)
+        if self.readings.arkit_rest is None:  # MediaPipe's reading of the neutral frames: its scores' zero
+            self.readings.calibrate_scores(self._rows.get("arkit", used if len(used) else rows))
         texture = np.array([p[3] for p in self._pending], np.float64)
         of_neutral = np.isin(rows, used)
         tex = texture[of_neutral] if of_neutral.any() else texture
         self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
         log.info("neutral set from %d frame(s)", max(len(used), 1))
         model, prior = self._new_model(np.asarray(neutral, np.float64))
-        if self.settings.relax_neutral and prior and self.arkit_rest is not None and self._neutral_fixed is None:
+        if (self.settings.relax_neutral and prior and self.readings.arkit_rest is not None
+                and self._neutral_fixed is None):
             model, prior = self._relaxed(model, prior)
         self._start_generator(model, prior)
         # refine the geometry against the user's own neutral, calibrate the eyes on the neutral frames
         # (a resumed take keeps its eyes), and fit the buffered frames
         geom = self.geometry.solve_sequence(lm)
-        if self.eyes is None:
+        if self.readings.eyes is None:
             sel = of_neutral if of_neutral.any() else np.ones(len(rows), bool)
-            self._calibrate_eyes(geom.iris[sel], geom.pose[sel])
+            self.readings.calibrate_eyes(geom.iris[sel], geom.pose[sel])
         self.filter.reset()
         self.iris_filter.reset()
         for (row, _, t, tex_i), metric, iris, pose in zip(self._pending, geom.metric, geom.iris, geom.pose,
@@ -593,7 +536,7 @@ class Capture:
         arkit, gaze = self._rows.get("arkit", rows), self._rows.get("gaze", rows)
         out = np.full((len(rows), gen.model.n_shapes), np.nan)
         for i in range(len(rows)):
-            t = gen.targets(self.named_target(arkit[i], gaze[i]))
+            t = gen.targets(self.readings.named_target(gen, arkit[i], gaze[i]))
             if t is not None:
                 out[i] = t
         return out
@@ -638,8 +581,8 @@ class Capture:
             landmarks=np.asarray(self._landmarks, np.float32).reshape(t, NUM_LANDMARKS, 3)
             if self.settings.keep_landmarks and len(self._landmarks) == t else None,
             metric=metric, signal_mm=r["signal_mm"], arkit=r["arkit"], tongue_out=r["tongue_out"],
-            gaze=r["gaze"], eye_centres=self.eyes.centres if self.eyes is not None else None,
-            gaze_rest=self.gaze_rest, arkit_rest=self.arkit_rest)
+            gaze=r["gaze"], eye_centres=self.readings.eyes.centres if self.readings.eyes is not None else None,
+            gaze_rest=self.readings.gaze_rest, arkit_rest=self.readings.arkit_rest)
 
     def close(self) -> None:
         if self._store is not None:
@@ -742,7 +685,7 @@ def capture(input: str | Path | FrameSource, output: str | Path | None = None, s
                 names, values = blend_channels(names, cap._rows.last("weights")[: len(names)],
                                                cap._rows.last("tongue_out"))
                 streamer.send(names, values, cap._rows.last("pose"), cap._rows.last("gaze"),
-                              cap.eyes.centres if cap.eyes is not None else None)
+                              cap.readings.eyes.centres if cap.readings.eyes is not None else None)
             if on_frame is not None:
                 on_frame(cap, item)
             if output is not None and time.monotonic() - last_save > settings.autosave_s:
