@@ -422,3 +422,24 @@ def test_the_halves_decimated_at_once_join_into_one_surface(dense_face, monkeypa
     assert len(np.unique(pv, axis=0)) == len(pv)
     assert np.unique(pf).size == len(pv)
     assert np.all(cKDTree(pv).query(v[idx])[0] < 1e-9)
+
+
+def test_a_programs_earlier_pymeshlab_call_does_not_change_the_proxy(dense_face):
+    import pymeshlab as ml
+
+    from facemorph.retarget import scan
+
+    _face, v, f = dense_face
+    idx = np.arange(0, 468, 2)
+    before = scan.decimate_proxy(v, f, v[idx], 1500, workers=1)
+    ms = ml.MeshSet()
+    ms.add_mesh(ml.Mesh(vertex_matrix=v, face_matrix=f.astype(np.int32)))
+    odd = {"qualitythr": 0.0, "planarquadric": True, "optimalplacement": False, "boundaryweight": 3.0,
+           "preservetopology": True}
+    try:
+        # the program's own collapse: pymeshlab keeps some of these values for calls that leave them out
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=len(f) // 2, **odd)
+        after = scan.decimate_proxy(v, f, v[idx], 1500, workers=1)
+    finally:  # this test's own trace gone: the documented values again, for the rest of the session
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=len(f) // 4, **scan.QUADRIC_DEFAULTS)
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])

@@ -73,6 +73,16 @@ PARALLEL_VERTICES = 400_000
 MERGE_REL = 1e-6
 #: A connected piece with fewer than this share of the vertices is "small" (reported, not removed).
 SMALL_PIECE_SHARE = 0.01
+#: Every parameter of the quadric collapse that a call does not set itself, at pymeshlab's documented
+#: defaults. pymeshlab keeps some of a filter's last-used values, process-wide, for the parameters a
+#: call leaves out: after one ``qualitythr=0`` call elsewhere in a program, a collapse asked for 10 of
+#: 64 faces stopped at 54, and the 1.7 M-vertex proxy ran for over 30 CPU-minutes instead of 25 s.
+QUADRIC_DEFAULTS = {"targetperc": 0.0, "qualitythr": 0.3, "boundaryweight": 1.0, "preservetopology": False,
+                    "optimalplacement": True, "planarquadric": False, "planarweight": 0.001, "selected": False}
+#: ... and of the repairs: non-manifold edges by removing faces (method 0, not splitting vertices),
+#: non-manifold vertices split without moving the copies apart.
+REPAIR_EDGES_METHOD = 0
+REPAIR_VERTEX_DISPLACEMENT = 0.0
 
 
 @dataclass(frozen=True)
@@ -179,8 +189,8 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
     del measured
     nm_edges, nm_vertices = int(found["non_two_manifold_edges"]), int(found["non_two_manifold_vertices"])
     if nm_edges or nm_vertices:  # else no repair (the filters cost seconds), and the arrays stand
-        ms.meshing_repair_non_manifold_edges()
-        ms.meshing_repair_non_manifold_vertices()
+        ms.meshing_repair_non_manifold_edges(method=REPAIR_EDGES_METHOD)
+        ms.meshing_repair_non_manifold_vertices(vertdispratio=REPAIR_VERTEX_DISPLACEMENT)
         ms.meshing_remove_unreferenced_vertices()
         vs, fs, label = _solve_mesh(ms)
     # holes are counted on a two-manifold surface (pymeshlab gives -1 otherwise): after the repair then
@@ -202,9 +212,10 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
 def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
               target_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     ms = _meshset(vertices, faces, quality)
-    # autoclean drops the vertices the collapses left unreferenced
+    # autoclean drops the vertices the collapses left unreferenced; every other parameter stated
     ms.meshing_decimation_quadric_edge_collapse(targetfacenum=max(int(target_faces), 4), preserveboundary=True,
-                                                preservenormal=True, qualityweight=True, autoclean=True)
+                                                preservenormal=True, qualityweight=True, autoclean=True,
+                                                **QUADRIC_DEFAULTS)
     return _arrays(ms)
 
 
