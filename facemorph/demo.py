@@ -310,18 +310,14 @@ def write_clip(path: Path, clip: DemoClip) -> Path:
 
 def plot_error(session, path: Path, threshold_mm: float) -> Path:
     """The paper's Figure 10: RMS error per frame, the threshold, and where shapes were added."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    from .figures import figure, save_png
     from .render import PLOT_ADDED_RGB, PLOT_RMS_RGB, PLOT_SIGNAL_RGB, PLOT_THRESHOLD_RGB
 
     def rgb(c: tuple[int, int, int]) -> tuple[float, ...]:
         return tuple(x / 255.0 for x in c)
 
     t = session.timestamps - session.timestamps[0]
-    fig, ax = plt.subplots(figsize=(9, 3.2), dpi=110)
+    fig, ax = figure((9, 3.2))
     signal = session.signal_mm if session.signal_mm is not None else session.rms_mm
     ax.plot(t, signal, lw=1.0, color=rgb(PLOT_SIGNAL_RGB), label="missed expression at capture (mm)")
     ax.plot(t, session.rms_mm, lw=1.2, color=rgb(PLOT_RMS_RGB), label="fit RMS, final model (mm)")
@@ -336,12 +332,7 @@ def plot_error(session, path: Path, threshold_mm: float) -> Path:
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    from .files import atomic_write
-
-    with atomic_write(path) as fh:
-        fig.savefig(fh, format="png")
-    plt.close(fig)
-    return path
+    return save_png(fig, path)
 
 
 def run_demo(out: Path, on_progress=None) -> dict:

@@ -235,11 +235,8 @@ def _label(row: dict[str, Any], keys: list[str]) -> str:
 
 
 def plot_results(rows: list[dict[str, Any]], out: Path, config: SweepConfig) -> list[Path]:
-    """The paper's plots from the table and the runs' series (matplotlib, Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The paper's plots from the table and the runs' series (matplotlib, without pyplot)."""
+    from .figures import figure, save_png
 
     keys = _setting_columns(config)
     ok = [r for r in rows if r["status"] == "ok"]
@@ -248,7 +245,7 @@ def plot_results(rows: list[dict[str, Any]], out: Path, config: SweepConfig) -> 
         return written
     # 1. error over time on the first input, every run, with markers where shapes were added
     first = ok[0]["input"]
-    fig, ax = plt.subplots(figsize=(8, 3.6), dpi=110)
+    fig, ax = figure((8, 3.6))
     for r in (r for r in ok if r["input"] == first):
         s = np.load(out / "runs" / f"{r['run']}.npz")
         line, = ax.plot(s["online_rms_mm"], lw=0.8, label=f"{_label(r, keys)} ({r['shapes']} shapes)")
@@ -261,11 +258,9 @@ def plot_results(rows: list[dict[str, Any]], out: Path, config: SweepConfig) -> 
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    written.append(out / "error_over_time.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
+    written.append(save_png(fig, out / "error_over_time.png"))
     # 2. held-out RMS and lip-gap error against the number of shapes
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), dpi=110)
+    fig, axes = figure((9, 3.6), ncols=2)
     groups = sorted({r.get("policy", "") or "default" for r in ok})
     for policy in groups:
         sel = [r for r in ok if (r.get("policy", "") or "default") == policy]
@@ -278,16 +273,14 @@ def plot_results(rows: list[dict[str, Any]], out: Path, config: SweepConfig) -> 
         a.legend(fontsize=7)
     fig.suptitle("Accuracy against model size (one point per run)")
     fig.tight_layout()
-    written.append(out / "rms_vs_shapes.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
+    written.append(save_png(fig, out / "rms_vs_shapes.png"))
     # 3. held-out RMS over settings x inputs: the tolerance study as a heat map
     settings_labels = list(dict.fromkeys(_label(r, keys) for r in rows))
     inputs = list(dict.fromkeys(r["input"] for r in rows))
     grid = np.full((len(settings_labels), len(inputs)), np.nan)
     for r in ok:
         grid[settings_labels.index(_label(r, keys)), inputs.index(r["input"])] = float(r["held_out_rms_mm"])
-    fig, ax = plt.subplots(figsize=(2.5 + 1.3 * len(inputs), 1.2 + 0.35 * len(settings_labels)), dpi=110)
+    fig, ax = figure((2.5 + 1.3 * len(inputs), 1.2 + 0.35 * len(settings_labels)))
     im = ax.imshow(grid, cmap="viridis", aspect="auto")
     for (i, j), v in np.ndenumerate(grid):
         ax.text(j, i, "failed" if np.isnan(v) else f"{v:.2f}", ha="center", va="center", fontsize=7,
@@ -297,7 +290,5 @@ def plot_results(rows: list[dict[str, Any]], out: Path, config: SweepConfig) -> 
     fig.colorbar(im, ax=ax, label="held-out RMS median (mm)")
     ax.set_title("Held-out RMS, settings x inputs", fontsize=9)
     fig.tight_layout()
-    written.append(out / "heatmap.png")
-    fig.savefig(written[-1])
-    plt.close(fig)
+    written.append(save_png(fig, out / "heatmap.png"))
     return written

@@ -277,3 +277,24 @@ def test_autogen_keeps_the_estimated_neutral_when_asked(tmp_path, capsys):
         else:  # moved to one end of the brows' range
             assert np.abs(neutral - estimate_neutral(frames)[0]).max() > 0.1 * np.abs(d).max()
     capsys.readouterr()
+
+
+def test_the_error_plot_leaves_the_programs_matplotlib_alone(tmp_path):
+    import cv2
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    from facemorph.demo import plot_error
+
+    before = matplotlib.get_backend()
+    matplotlib.use("pdf")  # the calling program's own choice (a notebook's or an app's backend)
+    try:
+        open_figures = plt.get_fignums()
+        path = plot_error(_session(), tmp_path / "error.png", 1.0)
+        assert matplotlib.get_backend() == "pdf"
+        assert plt.get_fignums() == open_figures  # pyplot holds nothing of it
+    finally:
+        matplotlib.use(before)
+    image = cv2.imread(str(path))
+    assert image is not None and image.shape[0] > 100 and image.shape[1] > 300
+    assert [p.name for p in tmp_path.iterdir()] == ["error.png"]  # written in place, no temporary left
