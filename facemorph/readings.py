@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from .gaze import EyeModel, calibrate_eyes, eye_look, gaze_angles
 from .landmarks.arkit import ARKIT_NAMES
+from .validation import as_array, check_shape
 
 if TYPE_CHECKING:
     from .blendshapes.generation import AutoGenerator
@@ -72,6 +73,7 @@ class RigReadings:
         """(2, 2) rad the gaze of one frame's (10, 3) cm iris points, each closing eye's (its eyeBlink
         score over :data:`BLINK_GATE`) held at its last open value; None before the eyes are
         calibrated."""
+        arkit = _scores(arkit)
         if self.eyes is None:
             return None
         out = np.array(gaze_angles(iris, self.eyes), np.float64)
@@ -92,6 +94,10 @@ class RigReadings:
         relative to the neutral's, (s - s0) / (1 - s0), clipped to [0, 1] (it reads a face against a
         generic neutral, the rig against this person's); for the eyeLook shapes the gaze. None
         without a rig."""
+        arkit = _scores(arkit)
+        if gaze is not None:
+            gaze = as_array("gaze", gaze, np.float64)
+            check_shape("gaze", gaze, (2, 2))
         if gen is None or not gen.prior:
             return None
         key = (id(gen.prior), gen.driven)
@@ -102,9 +108,18 @@ class RigReadings:
         out: dict[str, float] = {}
         if arkit is not None and np.isfinite(arkit).all():
             rest = self.arkit_rest[index] if self.arkit_rest is not None else np.zeros(len(index))
-            rel = np.clip((np.asarray(arkit, np.float64)[index] - rest) / np.maximum(1.0 - rest, SCORE_HEADROOM_MIN),
+            rel = np.clip((arkit[index] - rest) / np.maximum(1.0 - rest, SCORE_HEADROOM_MIN),
                           0.0, 1.0)
             out = dict(zip(names, rel.tolist(), strict=True))
         if gaze is not None and self.gaze_rest is not None:
             out.update(eye_look(gaze, self.gaze_rest))
         return out
+
+
+def _scores(arkit: NDArray[np.floating] | None) -> NDArray[np.float64] | None:
+    """One frame's ARKit scores as (52,) float64, or None."""
+    if arkit is None:
+        return None
+    a = as_array("arkit", arkit, np.float64)
+    check_shape("arkit", a, (len(ARKIT_NAMES),))
+    return a

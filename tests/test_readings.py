@@ -104,3 +104,15 @@ def test_calibration_ignores_frames_without_an_iris():
     assert readings.arkit_rest is None
     readings.calibrate_scores(np.stack([_scores(0.1), _scores(0.3), _scores(np.nan)]))
     assert np.allclose(readings.arkit_rest, 0.2, atol=1e-6)
+
+
+def test_readings_validate(rig_generator):
+    readings = RigReadings(eyes=synthetic_eyes())
+    with pytest.raises(ValueError, match=r"arkit: expected shape \(52\), got \(51,\)"):
+        readings.named_target(rig_generator, np.zeros(51), None)
+    with pytest.raises(ValueError, match=r"arkit: expected shape \(52\)"):
+        readings.gaze(np.zeros((10, 3)), np.zeros((2, 52)))
+    with pytest.raises(ValueError, match=r"gaze: expected shape \(2, 2\), got \(4,\)"):
+        readings.named_target(rig_generator, None, np.zeros(4))
+    with pytest.raises(ValueError, match=r"iris: expected"):
+        readings.gaze(np.zeros((9, 3)), None)
