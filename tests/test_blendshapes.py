@@ -546,6 +546,8 @@ def test_model_validation(face):
         model.evaluate(np.zeros(3))
     with pytest.raises(ValueError, match="vertex_weights"):
         BoundedSolver(model, vertex_weights=np.zeros(468))
+    with pytest.raises(ValueError, match=r"warm_start: expected \(0,\) weights, got \(2,\)"):
+        AutoGenerator(model).set_model(model, warm_start=np.zeros(2))
     for bad in (-1.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="lip_weight: expected finite >= 0"):
             BoundedSolver(model, lip_weight=bad)

@@ -310,7 +310,9 @@ class AutoGenerator:
     def set_model(self, model: BlendshapeModel, warm_start: NDArray[np.float64] | None = None) -> None:
         """Put ``model`` (the same shapes, changed) in place of the current one; the solver follows and
         keeps its warm start (the last fit's weights), or takes ``warm_start`` (k,) instead."""
-        prev = self.solver.prev if warm_start is None else warm_start
+        if warm_start is not None and np.shape(warm_start) != (model.n_shapes,):
+            raise ValueError(f"warm_start: expected ({model.n_shapes},) weights, got {np.shape(warm_start)}")
+        prev = self.solver.prev if warm_start is None else np.asarray(warm_start, np.float64)
         self._install(model)
         self.solver.prev = prev
 
