@@ -12,6 +12,7 @@ relative to the mean true displacement, per shape, then averaged (as benchmarks/
 
 Usage: python benchmarks/scan_transfer.py [--full-at 1]   (subdivision levels solved in full too)
        python benchmarks/scan_transfer.py --cli   (the whole command on files, plain and textured)
+       python benchmarks/scan_transfer.py --motion   (the motion-transfer table alone, ~30 s)
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ from retarget import errors, farthest_points
 CACHE = Path(__file__).resolve().parent / ".cache"
 BLINKS = ("eyeBlink_L", "eyeBlink_R")
 ORACLE_NEIGHBOURS = 16
+#: Face-region vertices farther than this from the captured face's surface (its 468 vertices on the
+#: ICT head, with the canonical triangles) lie past its outline: under the chin, toward the ears, up
+#: the forehead (cm).
+OUTLINE_CM = 1.0
 
 
 def ict_cached(shared: Path) -> dict[str, np.ndarray]:
@@ -96,6 +101,33 @@ def local_oracle(neutral: np.ndarray, deltas: np.ndarray, corr: np.ndarray, k: i
     return out
 
 
+def source_surface_interpolation(neutral: np.ndarray, deltas: np.ndarray, corr: np.ndarray,
+                                 faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(s, n, 3) on the face region, zero elsewhere: each face-region vertex's deltas interpolated
+    linearly on the source mesh (the correspondences with the source's triangles) at the vertex's
+    closest point on it; and (FACE_REGION,) each vertex's distance to that surface (cm)."""
+    import igl
+
+    src = neutral[corr]
+    d2, fi, closest = igl.point_mesh_squared_distance(neutral[:FACE_REGION], src, faces)
+    tri = faces[np.asarray(fi, np.int64)]
+    w = igl.barycentric_coordinates(np.ascontiguousarray(closest), *(np.ascontiguousarray(src[tri[:, i]])
+                                                                     for i in range(3)))
+    bad = ~np.isfinite(w).all(axis=1)  # a triangle whose corners share an ICT vertex: its first corner
+    w[bad] = [1.0, 0.0, 0.0]
+    out = np.zeros_like(deltas)
+    out[:, :FACE_REGION] = np.einsum("vc,kvcx->kvx", w, deltas[:, corr][:, tri])
+    return out, np.sqrt(np.maximum(d2, 0.0))
+
+
+def outline_points(pred: np.ndarray, true: np.ndarray, past: np.ndarray) -> float:
+    """Of the mean relative error (as :func:`retarget.errors`), the points the vertices ``past`` the
+    captured face's outline contribute (face-region mask)."""
+    err = np.linalg.norm(pred[:, :FACE_REGION] - true[:, :FACE_REGION], axis=2)
+    mag = np.linalg.norm(true[:, :FACE_REGION], axis=2).mean(axis=1)
+    return float(100 * np.mean(err[:, past].sum(axis=1) / FACE_REGION / np.maximum(mag, 1e-12)))
+
+
 def motion_rows(shared: Path) -> list[dict]:
     """Biharmonic against gradient (deformation) transfer onto the 26 k ICT head, with two sources:
     468 farthest-point samples (no triangles: biharmonic only), and ICT sampled in the captured
@@ -113,6 +145,8 @@ def motion_rows(shared: Path) -> list[dict]:
     fps = farthest_points(d["neutral"][:FACE_REGION], 468)
     canon = canonical_correspondences(rig)
     faces = load_canonical_face().faces
+    _, outline_distance = source_surface_interpolation(d["neutral"], d["deltas"][:1], canon, faces)
+    past = outline_distance > OUTLINE_CM
     runs = {
         "biharmonic, 468 farthest-point samples": lambda: DeformationTransfer(
             d["neutral"], d["faces"], fps, d["neutral"][fps]).transfer(d["deltas"][:, fps]),
@@ -123,6 +157,8 @@ def motion_rows(shared: Path) -> list[dict]:
         "gradient (Sumner-Popovic), the 468-vertex face topology": lambda: GradientTransfer(
             d["neutral"], d["faces"], canon, d["neutral"][canon], faces, np.arange(468)).transfer(
             d["deltas"][:, canon]),
+        "linear on the source's own triangles (each vertex at its closest point on the 468-vertex face)":
+            lambda: source_surface_interpolation(d["neutral"], d["deltas"], canon, faces)[0],
         f"oracle: {ORACLE_NEIGHBOURS} nearest correspondences mixed by weights fitted to the truth, the "
         "468-vertex face topology": lambda: local_oracle(d["neutral"], d["deltas"], canon),
     }
@@ -134,7 +170,10 @@ def motion_rows(shared: Path) -> list[dict]:
         e, r = errors(pred, d["deltas"])
         rows.append({"method, source": label, "mean relative error": f"{100 * r.mean():.1f}%",
                      "median": f"{100 * np.median(r):.1f}%", "blinks": f"{100 * r[blinks].mean():.1f}%",
+                     "of it past the face's outline": f"{outline_points(pred, d['deltas'], past):.1f}",
                      "mean error mm": round(float(e.mean()), 3), "s (53 shapes)": round(seconds, 2)})
+    print(f"{past.mean():.1%} of the face region's vertices lie over {OUTLINE_CM:g} cm from the captured face's "
+          "surface (past its outline)", file=sys.stderr)
     return rows
 
 
@@ -250,6 +289,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--full-at", type=int, nargs="*", default=[1], help="subdivision levels also solved in full")
+    ap.add_argument("--motion", action="store_true", help="instead: the motion-transfer table alone")
     ap.add_argument("--cli", action="store_true", help="instead: the whole `facemorph transfer` command on files "
                     "of the 1.7 M-vertex head, plain and textured (~5 GB of temporary files)")
     args = ap.parse_args(argv)
@@ -258,6 +298,11 @@ def main(argv=None) -> int:
         return 0
     shared = shared_or_skip()
     if shared is None:
+        return 0
+    if args.motion:
+        motion = motion_rows(shared)
+        print(table(motion, list(motion[0])))
+        write_results("scan_transfer_motion", {"motion": motion})
         return 0
     if args.cli:
         CACHE.mkdir(parents=True, exist_ok=True)
