@@ -7,6 +7,10 @@ and the held-out RMS median (mm, against the observed landmarks) is measured for
 
 - the model's bounded fit (what the blendshape table reports), and its shapes fitted unbounded (plain
   least squares on the effective deltas: the span alone, no box);
+- the best signed model with the same shapes' vertex groups: the effective deltas ``W_j (.) D_j`` and
+  unbounded weights fitted to the training half by alternating least squares, from the model's own
+  shapes and from random ones (:data:`RESTARTS`, :data:`ALS_ROUNDS` rounds each), the lowest
+  training error kept (what the groups alone allow, before the box and the growth's choices);
 - PCA of the training displacements from the model's neutral with k (the model's count), 2k, 4k and
   every component (the training half's whole span);
 - and the share of each of the first six principal components' energy in the default vertex groups
@@ -32,6 +36,31 @@ from facemorph.metrics import pca_reconstruction, rms_mm
 
 #: Principal components whose group shares are reported.
 COMPONENTS = 6
+#: The signed, grouped reference: random starts besides the model's own shapes, and rounds of each.
+RESTARTS = 3
+ALS_ROUNDS = 100
+#: Ridge of the per-vertex delta solve, relative (a vertex that no shape's group reaches stays solvable).
+ALS_RIDGE = 1e-9
+
+
+def unbounded_fit(basis: np.ndarray, frames: np.ndarray, neutral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, n, 3) the least-squares fit of (T, n, 3) frames by (k, 3n) effective deltas, and (T, k) weights."""
+    coef = np.linalg.lstsq(basis.T, (frames - neutral).reshape(len(frames), -1).T, rcond=None)[0].T
+    return neutral + (coef @ basis).reshape(frames.shape), coef
+
+
+def grouped_signed(masks: np.ndarray, deltas: np.ndarray, train: np.ndarray, neutral: np.ndarray) -> np.ndarray:
+    """(k, n, 3) deltas whose effective shapes ``masks[:, :, None] * deltas`` fit ``train`` best with
+    unbounded weights: alternating least squares from ``deltas``."""
+    x = train - neutral
+    k = len(deltas)
+    for _ in range(ALS_ROUNDS):
+        _, a = unbounded_fit((masks[:, :, None] * deltas).reshape(k, -1), train, neutral)
+        ata = a.T @ a
+        atx = np.einsum("tk,tnc->knc", a, x)
+        g = masks.T[:, :, None] * masks.T[:, None, :] * ata + ALS_RIDGE * np.trace(ata) * np.eye(k)
+        deltas = np.linalg.solve(g, masks.T[:, :, None] * atx.transpose(1, 0, 2)).transpose(1, 0, 2)
+    return deltas
 
 
 def median_rms(recon: np.ndarray, frames: np.ndarray) -> float:
@@ -45,9 +74,15 @@ def clip_row(name: str, frames: np.ndarray, faces: np.ndarray) -> dict:
     k, n0 = model.n_shapes, model.neutral
     held = fit_sequence(model, test)
     bounded = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
-    basis = model.effective_deltas().reshape(k, -1)
-    coef = np.linalg.lstsq(basis.T, (test - n0).reshape(len(test), -1).T, rcond=None)[0]
-    unbounded = n0 + (coef.T @ basis).reshape(test.shape)
+    unbounded, _ = unbounded_fit(model.effective_deltas().reshape(k, -1), test, n0)
+    masks = model.group_weights[model.shape_group]
+    rng = np.random.default_rng(0)
+    starts = [model.deltas] + [0.1 * rng.normal(size=model.deltas.shape) for _ in range(RESTARTS)]
+    fitted = [grouped_signed(masks, d, train, n0) for d in starts]
+    train_err = [median_rms(unbounded_fit((masks[:, :, None] * d).reshape(k, -1), train, n0)[0], train)
+                 for d in fitted]
+    best = fitted[int(np.argmin(train_err))]
+    grouped = median_rms(unbounded_fit((masks[:, :, None] * best).reshape(k, -1), test, n0)[0], test)
     full = min(len(train), 3 * train.shape[1])
     pca = {m: median_rms(pca_reconstruction(train, test, n0, min(m * k, full)), test) for m in (1, 2, 4)}
     _, s, vt = np.linalg.svd((train - n0).reshape(len(train), -1), full_matrices=False)
@@ -59,10 +94,12 @@ def clip_row(name: str, frames: np.ndarray, faces: np.ndarray) -> dict:
     return {"clip": name, "train frames": split, "shapes k": k,
             "model, bounded": round(median_rms(bounded, test), 3),
             "model's shapes, unbounded": round(median_rms(unbounded, test), 3),
+            "best signed, the same groups": round(grouped, 3),
             "PCA k": round(pca[1], 3), "PCA 2k": round(pca[2], 3), "PCA 4k": round(pca[4], 3),
             "PCA, the whole span": round(median_rms(pca_reconstruction(train, test, n0, full), test), 3),
-            "x PCA k (bounded / unbounded)": f"{median_rms(bounded, test) / pca[1]:.2f} / "
-                                             f"{median_rms(unbounded, test) / pca[1]:.2f}",
+            "x PCA k (bounded / unbounded / best signed)": f"{median_rms(bounded, test) / pca[1]:.2f} / "
+                                                           f"{median_rms(unbounded, test) / pca[1]:.2f} / "
+                                                           f"{grouped / pca[1]:.2f}",
             "top components' largest group share": " ".join(f"{max(sh):.2f}" for sh in shares),
             "energy of the top components": " ".join(f"{x:.2f}" for x in (s[:COMPONENTS] ** 2 / (s**2).sum())),
             "_shares": shares}
