@@ -100,8 +100,9 @@ def shape_worth(gen: AutoGenerator) -> tuple[NDArray[np.float64], NDArray[np.flo
     worth, cos, _ = shape_statistics(gen)
     return worth, cos
 
+
 def shape_statistics(gen: AutoGenerator, fit: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-                      ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """:func:`shape_worth`, and the (k, k) Gram matrix of the shapes' weights on the remembered
     frames (A^T A: how much each moves, and with which others); ``fit``: the current model's
     :meth:`~.generation.AutoGenerator.fit_remembered`, if already made."""
@@ -115,6 +116,7 @@ def shape_statistics(gen: AutoGenerator, fit: tuple[NDArray[np.float64], NDArray
     cost = description_cost(r)
     norms = np.sqrt(np.maximum(np.diag(sv._gram), 1e-300))
     return gain / cost, sv._gram / np.outer(norms, norms), a.T @ a
+
 
 def replace_weak(gen: AutoGenerator, rounds: int = REPLACE_ROUNDS) -> int:
     """Try replacing weak generated shapes by what the shapes miss (:data:`REPLACE_ROUNDS`).
@@ -158,6 +160,7 @@ def replace_weak(gen: AutoGenerator, rounds: int = REPLACE_ROUNDS) -> int:
     if kept:
         log.info("replaced %d weak shapes by what the shapes missed", kept)
     return kept
+
 
 def merge_pairs(gen: AutoGenerator, rounds: int = PAIR_MERGE_ROUNDS) -> list[str]:
     """Merge pairs of generated shapes that split one motion (:data:`PAIR_MERGE_ROUNDS`).
@@ -207,6 +210,7 @@ def merge_pairs(gen: AutoGenerator, rounds: int = PAIR_MERGE_ROUNDS) -> list[str
         log.info("merged %d pairs of shapes that split one motion: %s", len(removed), ", ".join(removed))
     return removed
 
+
 def _merge_candidate(gen: AutoGenerator, a: NDArray[np.float64], r: NDArray[np.float64], tried: set[frozenset[str]]
                      ) -> tuple[int, int] | None:
     """The next pair for :func:`merge_pairs`: (kept, removed) shape indices, or None."""
@@ -224,6 +228,7 @@ def _merge_candidate(gen: AutoGenerator, a: NDArray[np.float64], r: NDArray[np.f
         if abs(cos[j, i]) >= PAIR_MERGE_COS and frozenset((names[i], names[j])) not in tried:
             return i, int(j)
     return None
+
 
 def prune(gen: AutoGenerator, rounds: int = MDL_ROUNDS) -> list[str]:
     """Remove the generated shapes that do not pay for themselves (:data:`MDL_KEEP`), merge
@@ -251,6 +256,7 @@ def prune(gen: AutoGenerator, rounds: int = MDL_ROUNDS) -> list[str]:
         log.info("removed %d shapes (unpaid for, merged or joined): %s", len(removed), ", ".join(removed))
     return removed
 
+
 def _joins(gen: AutoGenerator, weight_gram: NDArray[np.float64], generated: NDArray[np.bool_], drop: set[int]
            ) -> list[list[int]]:
     """Sets of generated shapes, each from a different generation group, whose weights pairwise move
@@ -274,6 +280,7 @@ def _joins(gen: AutoGenerator, weight_gram: NDArray[np.float64], generated: NDAr
             taken.update(members)
             out.append(members)
     return out
+
 
 def _join_and_remove(gen: AutoGenerator, joins: list[list[int]], drop: set[int]) -> None:
     """Replace each set in ``joins`` by one shape in the joined group (the sum of their effective
