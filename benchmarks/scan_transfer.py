@@ -101,15 +101,24 @@ def local_oracle(neutral: np.ndarray, deltas: np.ndarray, corr: np.ndarray, k: i
     return out
 
 
+def outline_distance(neutral: np.ndarray, corr: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(FACE_REGION,) each face-region vertex's distance (cm) to the source mesh (the correspondences
+    with the source's triangles)."""
+    import igl
+
+    d2 = igl.point_mesh_squared_distance(neutral[:FACE_REGION], neutral[corr], faces)[0]
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
 def source_surface_interpolation(neutral: np.ndarray, deltas: np.ndarray, corr: np.ndarray,
-                                 faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                                 faces: np.ndarray) -> np.ndarray:
     """(s, n, 3) on the face region, zero elsewhere: each face-region vertex's deltas interpolated
     linearly on the source mesh (the correspondences with the source's triangles) at the vertex's
-    closest point on it; and (FACE_REGION,) each vertex's distance to that surface (cm)."""
+    closest point on it."""
     import igl
 
     src = neutral[corr]
-    d2, fi, closest = igl.point_mesh_squared_distance(neutral[:FACE_REGION], src, faces)
+    _, fi, closest = igl.point_mesh_squared_distance(neutral[:FACE_REGION], src, faces)
     tri = faces[np.asarray(fi, np.int64)]
     w = igl.barycentric_coordinates(np.ascontiguousarray(closest), *(np.ascontiguousarray(src[tri[:, i]])
                                                                      for i in range(3)))
@@ -117,7 +126,7 @@ def source_surface_interpolation(neutral: np.ndarray, deltas: np.ndarray, corr: 
     w[bad] = [1.0, 0.0, 0.0]
     out = np.zeros_like(deltas)
     out[:, :FACE_REGION] = np.einsum("vc,kvcx->kvx", w, deltas[:, corr][:, tri])
-    return out, np.sqrt(np.maximum(d2, 0.0))
+    return out
 
 
 def outline_points(pred: np.ndarray, true: np.ndarray, past: np.ndarray) -> float:
@@ -145,8 +154,7 @@ def motion_rows(shared: Path) -> list[dict]:
     fps = farthest_points(d["neutral"][:FACE_REGION], 468)
     canon = canonical_correspondences(rig)
     faces = load_canonical_face().faces
-    _, outline_distance = source_surface_interpolation(d["neutral"], d["deltas"][:1], canon, faces)
-    past = outline_distance > OUTLINE_CM
+    past = outline_distance(d["neutral"], canon, faces) > OUTLINE_CM
     runs = {
         "biharmonic, 468 farthest-point samples": lambda: DeformationTransfer(
             d["neutral"], d["faces"], fps, d["neutral"][fps]).transfer(d["deltas"][:, fps]),
@@ -158,7 +166,7 @@ def motion_rows(shared: Path) -> list[dict]:
             d["neutral"], d["faces"], canon, d["neutral"][canon], faces, np.arange(468)).transfer(
             d["deltas"][:, canon]),
         "linear on the source's own triangles (each vertex at its closest point on the 468-vertex face)":
-            lambda: source_surface_interpolation(d["neutral"], d["deltas"], canon, faces)[0],
+            lambda: source_surface_interpolation(d["neutral"], d["deltas"], canon, faces),
         f"oracle: {ORACLE_NEIGHBOURS} nearest correspondences mixed by weights fitted to the truth, the "
         "468-vertex face topology": lambda: local_oracle(d["neutral"], d["deltas"], canon),
     }
