@@ -9,7 +9,7 @@ import pytest
 
 from facemorph.canonical import load_canonical_face
 from facemorph.meshio import write_obj
-from facemorph.retarget.scan import ProxyMap, ProxyTransfer, make_transfer, prepare_target
+from facemorph.retarget.scan import ProxyMap, ProxyTransfer, cluster_vertices, make_transfer, prepare_target
 from facemorph.retarget.transfer import DeformationTransfer
 from facemorph.synthetic import expression_fields
 
@@ -136,13 +136,23 @@ def test_transfer_onto_a_messy_target_keeps_its_vertex_count_and_order():
     assert np.abs(rigid[0, 470:473]).max() > 0
 
 
-def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face):
+@pytest.mark.parametrize(("levels", "size", "first_pass"), [(2, 1500, False), (3, 3000, True)],
+                         ids=["collapse", "clustered-then-collapse"])
+def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face, monkeypatch, levels, size, first_pass):
+    import igl
+
+    from facemorph.retarget import scan
+
     face, v, f = dense_face
+    if levels == 3:  # 27.6 k vertices, 18 times the proxy's triangles: the clustering first pass runs
+        v, f = (np.asarray(a) for a in igl.upsample(v, f)[:2])
+    clustered = []
+    monkeypatch.setattr(scan, "cluster_vertices", lambda *a: clustered.append(1) or cluster_vertices(*a))
     idx = np.arange(0, 468, 2)  # a sparse set of correspondences: the solve must interpolate
     fields = expression_fields()
     deltas = np.stack([fields[n] for n in ("jaw_open", "smile_left", "brow_raise")])
     full = DeformationTransfer(v, f, idx, face.vertices[idx]).transfer(deltas[:, idx])
-    proxy = ProxyTransfer(v, f, idx, face.vertices[idx], proxy_size=1500)
+    proxy = ProxyTransfer(v, f, idx, face.vertices[idx], proxy_size=size)
     assert proxy.proxy_vertices < 0.3 * len(v)
     got = proxy.transfer(deltas[:, idx])
     assert got.shape == full.shape
@@ -151,7 +161,87 @@ def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face):
         assert err < PROXY_REL, f"shape {j}: proxy off the full solve by {err:.1%}"
     # the correspondences are proxy vertices: exact there
     assert np.allclose(got[:, idx], deltas[:, idx], atol=1e-6)
-    assert np.all(proxy.snap_distance < 1e-9)
+    assert bool(clustered) == first_pass
+    # the collapse alone keeps their vertices; after the first pass some slide, and the nearest proxy
+    # vertex is moved onto each: by less than half the proxy's mean edge
+    if first_pass:
+        assert 0 < proxy.snap_distance.max() < 0.5 * igl.avg_edge_length(*proxy.proxy_mesh)
+    else:
+        assert np.all(proxy.snap_distance < 1e-9)
+
+
+def grid_sheet(n: int, z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n vertex grid of unit spacing in the plane z, its triangles facing +z."""
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float), indexing="ij")
+    v = np.column_stack([x.ravel(), y.ravel(), np.full(n * n, z)])
+    i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
+    a, b, c, d = i.ravel(), i.ravel() + n, i.ravel() + n + 1, i.ravel() + 1
+    return v, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])]).astype(np.int64)
+
+
+def test_clustering_a_grid_keeps_the_fixed_vertices_and_gives_clean_triangles():
+    v, f = grid_sheet(33)
+    border = (v[:, 0] == 0) | (v[:, 0] == 32) | (v[:, 1] == 0) | (v[:, 1] == 32)
+    cv, cf, label = cluster_vertices(v, f, 4.0, border)
+    # the interior's 31 x 31 vertices in cells of 4 x 4 (the cells start at the grid's corner): 8 x 8
+    # clusters; the 128 border vertices alone
+    assert len(cv) == 64 + 128 and label.shape == (len(v),) and label.max() == len(cv) - 1
+    assert np.array_equal(cv[label[border]], v[border])
+    assert np.array_equal(np.bincount(label)[label[border]], np.ones(128, int))
+    for c in range(len(cv)):  # each cluster at its vertices' mean
+        np.testing.assert_allclose(cv[c], v[label == c].mean(axis=0), atol=1e-12)
+    # no triangle lost a corner or is there twice, and the plane still faces +z
+    assert np.all((cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 2] != cf[:, 0]))
+    assert len(np.unique(np.sort(cf, axis=1), axis=0)) == len(cf)
+    normal = np.cross(cv[cf[:, 1]] - cv[cf[:, 0]], cv[cf[:, 2]] - cv[cf[:, 0]])
+    assert np.all(normal[:, 2] > 0) and len(cf) < 0.2 * len(f)
+
+
+def test_clustering_never_joins_two_close_sheets_nor_the_sides_of_a_fold():
+    # two separate sheets a tenth of a cell apart (a lip over the other): no cluster holds both
+    a, fa = grid_sheet(12)
+    b, fb = grid_sheet(12, z=0.4)
+    v, f = np.vstack([a, b]), np.vstack([fa, fb + len(a)])
+    sheet = np.repeat([0, 1], len(a))
+    label = cluster_vertices(v, f, 4.0)[2]
+    assert len(np.unique(label)) < 0.2 * len(v)
+    assert all(len(np.unique(sheet[label == c])) == 1 for c in np.unique(label))
+    # one sheet folded back over itself, joined along its edge (a lip's margin): the two sides face
+    # apart, and stay apart though edges join them inside a cell
+    top = b.copy()
+    top[:, 0] = 11.0 - top[:, 0]  # mirrored in x, so its triangles face -z and the two meet at x = 11
+    fold_v = np.vstack([a, top])
+    fold_f = np.vstack([fa, fb + len(a)])
+    edge = np.flatnonzero(a[:, 0] == 11.0)
+    fold_f = np.vstack([fold_f, np.column_stack([edge[:-1], edge[1:], edge[:-1] + len(a)]),
+                        np.column_stack([edge[1:], edge[1:] + len(a), edge[:-1] + len(a)])])
+    label = cluster_vertices(fold_v, fold_f, 4.0)[2]
+    assert all(len(np.unique(sheet[label == c])) == 1 for c in np.unique(label))
+
+
+def test_a_flat_triangle_and_the_vertex_only_it_used_are_left_out_of_the_proxy():
+    from facemorph.retarget import scan
+
+    v, f = grid_sheet(5)
+    # a vertex at the middle of the border edge 0-1, in one flat triangle of its own
+    v = np.vstack([v, 0.5 * (v[0] + v[1])])
+    f = np.vstack([f, [[0, len(v) - 1, 1]]])
+    pv, pf = scan._without_flat(v, f)
+    assert len(pv) == 25 and len(pf) == len(f) - 1
+    assert np.array_equal(pv, v[:25]) and np.array_equal(pf, f[:-1])
+    grid_v, grid_f = v[:25], f[:-1]
+    same = scan._without_flat(grid_v, grid_f)  # nothing flat: the arrays as they were
+    assert same[0] is grid_v and same[1] is grid_f
+
+
+def test_clustering_validates():
+    v, f = grid_sheet(4)
+    for bad, match in [({"cell": 0.0}, "cell"), ({"cell": np.nan}, "cell"), ({"fixed": np.zeros(3, bool)}, "fixed")]:
+        kwargs = {"cell": 1.0, "fixed": None} | bad
+        with pytest.raises(ValueError, match=match):
+            cluster_vertices(v, f, kwargs["cell"], kwargs["fixed"])
+    with pytest.raises(ValueError, match="faces"):
+        cluster_vertices(v, f + 100, 1.0)
 
 
 def test_carry_back_is_exact_for_a_linear_field_and_stays_on_its_piece():

@@ -18,9 +18,11 @@ interpolates is smooth. So:
 2. **The proxy** (:func:`decimate_proxy`): above :data:`PROXY_VERTICES`, pymeshlab's quadric edge
    collapse (``meshing_decimation_quadric_edge_collapse``) to :data:`PROXY_SIZE` vertices, boundaries
    kept, and a per-vertex quality that makes collapses near the correspondences :data:`NEAR_WEIGHT`
-   times costlier (the face stays dense).
+   times costlier (the face stays dense). A piece over :data:`CLUSTER_ABOVE` times the proxy's size
+   is first clustered (:func:`cluster_vertices`, which keeps the lips apart) to about four vertices
+   per proxy vertex: the collapse's cost is linear in what it removes. Flat triangles are left out.
 3. **The solve** on the proxy (biharmonic, factorised once for all shapes), each correspondence on
-   the proxy vertex nearest its target vertex (same connected piece).
+   the proxy vertex nearest its target vertex (same connected piece), that vertex moved onto it.
 4. **Back to every vertex** (:class:`ProxyMap`): each full-resolution vertex takes the barycentric
    interpolation of the proxy's displacement at its closest point on the proxy, among the proxy
    triangles of its own connected piece (an eyelid never reads the eyeball under it).
@@ -45,7 +47,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..memory import ordinary_pages
-from ..meshio import inspect_mesh, pieces_of, snap_close_vertices
+from ..meshio import first_of_equal_rows, inspect_mesh, pieces_of, snap_close_vertices
 from ..validation import as_array, check_faces, check_vertices
 from .transfer import DeformationTransfer, TransferReport
 
@@ -68,6 +70,16 @@ NEAR_WEIGHT = 20.0
 KEEP_WEIGHT = 1e4
 #: Above this many vertices, the proxy is decimated in two halves at once (two cores).
 PARALLEL_VERTICES = 400_000
+#: A piece with more than this many times the triangles it is decimated to is first clustered
+#: (:func:`cluster_vertices`): the collapse's cost is linear in what it removes, and at 1.7 M vertices
+#: it took 23 s of a 40 s run.
+CLUSTER_ABOVE = 8.0
+#: ... on a grid whose cell is this share of the proxy's mean edge (an equilateral mesh of the
+#: piece's area and target triangle count): about four vertices per proxy vertex are left to collapse.
+CLUSTER_CELL = 0.5
+#: A triangle with less area than this share of a square of the clustering's cell (or of the proxy's
+#: mean edge) is flat, and left out of the solve.
+FLAT_SHARE = 1e-9
 #: Vertices closer than this share of the bounding-box diagonal are merged (1e-6 of a 30 cm head is
 #: 0.3 um: float-printing twins; a modelled gap is wider).
 MERGE_REL = 1e-6
@@ -209,8 +221,98 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
     return vs, fs, report, label
 
 
+def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: ArrayLike | None = None
+                     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """Vertex clustering that keeps sheets apart: a fast first pass before an edge collapse.
+
+    The vertices in one cube of a grid of side ``cell`` whose normals lean toward the same one of the
+    six axis directions, and which are joined by edges inside the cube, become one vertex at their
+    mean. So two surfaces closer than a cell (the upper and the lower lip, an eyelid and the eyeball)
+    are never merged, nor the two sides of a fold (a lip's margin). A triangle that loses a corner is
+    dropped, and a triangle repeated (in either orientation) is kept once. Unlike an edge collapse,
+    clustering may leave non-manifold edges: it serves a proxy's first pass, where the collapse that
+    follows sets the surface. (pymeshlab's ``meshing_decimation_clustering`` and Open3D's
+    ``simplify_vertex_clustering`` cluster by position alone, and join the lips.)
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64; faces : (m, 3) int64.
+    cell : the grid's side, in the vertices' units (> 0).
+    fixed : (n,) bool, optional. Vertices left as they are, each a cluster of its own.
+
+    Returns
+    -------
+    (c, 3) float64 the cluster vertices (the fixed ones at their own positions), (m', 3) int64 the
+    triangles on them (in the input's order), and (n,) int64 each input vertex's cluster.
+    """
+    v = check_vertices("vertices", vertices)
+    f = check_faces("faces", faces, len(v))
+    if not (np.isfinite(cell) and cell > 0):
+        raise ValueError(f"cell: expected a grid side > 0, got {cell}")
+    keep = np.zeros(len(v), bool) if fixed is None else as_array("fixed", fixed, bool).reshape(-1)
+    if keep.shape != (len(v),):
+        raise ValueError(f"fixed: expected ({len(v)},) flags, got {keep.shape}")
+    if not len(f):
+        return v.copy(), f.copy(), np.arange(len(v), dtype=np.int64)
+    import igl
+
+    normal = igl.per_vertex_normals(v, f)
+    axis = np.argmax(np.abs(normal), axis=1)
+    side = 2 * axis + (normal[np.arange(len(v)), axis] > 0)
+    key = np.column_stack([np.floor((v - v.min(axis=0)) / cell).astype(np.int64), side])
+    # within a cell and a direction, only what edges inside it join: each such group is a cluster
+    edges = np.concatenate([f[:, :2], f[:, 1:], f[:, ::2]])
+    inside = ~keep[edges[:, 0]] & ~keep[edges[:, 1]] & (key[edges[:, 0]] == key[edges[:, 1]]).all(axis=1)
+    group = pieces_of(len(v), np.zeros((0, 3), np.int64), edges[inside])
+    label = np.unique(group, return_inverse=True)[1].reshape(-1).astype(np.int64)
+    count = np.bincount(label)
+    clustered = np.column_stack([np.bincount(label, v[:, i], len(count)) for i in range(3)]) / count[:, None]
+    clustered[label[keep]] = v[keep]  # exactly (a fixed vertex is alone in its cluster)
+    tri = label[f]
+    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 2] != tri[:, 0])]
+    first = first_of_equal_rows(np.sort(tri, axis=1))
+    tri = tri[first == np.arange(len(tri))]
+    # a cluster can land on the line between two others (exactly, on a midpoint-subdivided surface)
+    return clustered, tri[~_flat(clustered, tri, cell)], label
+
+
+def _flat(vertices: NDArray[np.float64], faces: NDArray[np.int64], size: float) -> NDArray[np.bool_]:
+    """(m,) the triangles with less area than :data:`FLAT_SHARE` of a square of side ``size``: they
+    would give the solve's cotangents an infinity."""
+    corner = vertices[faces]
+    area2 = np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1)
+    return area2 <= 2.0 * FLAT_SHARE * size**2
+
+
+def _clustered(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
+               target_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """The first pass of :func:`_decimate` on a large piece: :func:`cluster_vertices` on a cell of
+    :data:`CLUSTER_CELL` proxy edges, the boundaries (the halves' cut among them) and the
+    correspondences' own vertices with their rings fixed; each cluster's quality the mean of its
+    vertices'."""
+    import igl
+
+    corner = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1).sum()
+    edge = np.sqrt(4.0 * area / (np.sqrt(3.0) * max(target_faces, 1)))
+    border = np.zeros(len(vertices), bool)
+    on_border = np.asarray(igl.is_border_vertex(faces), bool)
+    border[: len(on_border)] = on_border
+    # a correspondence's vertex with its one ring: with the ring in one cluster, its triangles would
+    # all lose a corner and the vertex would be gone
+    ring = np.zeros(len(vertices), bool)
+    ring[faces[(quality >= KEEP_WEIGHT)[faces].any(axis=1)].reshape(-1)] = True
+    fixed = border | ring
+    v, f, label = cluster_vertices(vertices, faces, CLUSTER_CELL * edge, fixed)
+    q = np.bincount(label, quality, len(v)) / np.bincount(label, minlength=len(v))
+    log.debug("proxy first pass: %d vertices clustered to %d (cell %.3g)", len(vertices), len(v), CLUSTER_CELL * edge)
+    return v, f, q
+
+
 def _decimate(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
               target_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    if len(faces) > CLUSTER_ABOVE * target_faces:
+        vertices, faces, quality = _clustered(vertices, faces, quality, target_faces)
     ms = _meshset(vertices, faces, quality)
     # autoclean drops the vertices the collapses left unreferenced; every other parameter stated
     ms.meshing_decimation_quadric_edge_collapse(targetfacenum=max(int(target_faces), 4), preserveboundary=True,
@@ -271,7 +373,7 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     target = 2 * size
     if len(faces) < 2 * PARALLEL_VERTICES or workers < 2 or "fork" not in multiprocessing.get_all_start_methods():
         v, f = _submesh(vertices, faces, np.ones(len(faces), bool))
-        return _decimate(v, f, _quality(v, keep_near), target)
+        return _without_flat(*_decimate(v, f, _quality(v, keep_near), target))
     axis = int(np.argmax(np.ptp(vertices, axis=0)))
     centre = vertices[:, axis][faces].mean(axis=1)
     first = centre < np.median(centre)
@@ -290,7 +392,21 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
     v = np.concatenate([mine[0], theirs[0]])
     f = np.concatenate([mine[1], theirs[1] + len(mine[0])])
     merged, inverse = np.unique(v, axis=0, return_inverse=True)  # the cut's vertices, in both halves
-    return merged, inverse.reshape(-1)[f]
+    return _without_flat(merged, inverse.reshape(-1)[f])
+
+
+def _without_flat(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> tuple[NDArray[np.float64],
+                                                                                   NDArray[np.int64]]:
+    """The proxy without flat triangles (:func:`_flat` at its mean edge), and the vertices only they used."""
+    if not len(faces):
+        return vertices, faces
+    corner = vertices[faces]
+    edge = float(np.mean(np.linalg.norm(corner - np.roll(corner, 1, axis=1), axis=2)))
+    flat = _flat(vertices, faces, edge)
+    if flat.any():
+        log.info("proxy: %d flat triangles left out of the solve", int(flat.sum()))
+        return _submesh(vertices, faces, ~flat)
+    return vertices, faces
 
 
 class ProxyMap:
@@ -382,7 +498,9 @@ def _full_resolution(vertices: NDArray[np.float64], faces: NDArray[np.int64]):
 class ProxyTransfer:
     """:class:`.transfer.DeformationTransfer` for scan-size targets: prepared, solved on a proxy, and
     carried back to every vertex. Same arguments and :meth:`transfer` as ``DeformationTransfer``,
-    plus ``proxy_size``; ``report`` is the proxy solve's, ``cleaning`` the :class:`CleaningReport`."""
+    plus ``proxy_size``; ``report`` is the proxy solve's, ``cleaning`` the :class:`CleaningReport`,
+    ``proxy_mesh`` the proxy (vertices (p, 3), faces (q, 3)) and ``snap_distance`` (c,) how far each
+    correspondence's nearest proxy vertex was moved onto it (target units)."""
 
     @ordinary_pages()
     def __init__(self, target_vertices: ArrayLike, target_faces: ArrayLike, target_index: ArrayLike,
@@ -425,6 +543,14 @@ class ProxyTransfer:
                 cand = np.arange(len(pv))
             pidx[sel] = cand[cKDTree(pv[cand]).query(v[idx[sel]])[1]]
         self.snap_distance = np.linalg.norm(pv[pidx] - v[idx], axis=1)
+        # ... and that vertex moved onto it (the first of several sharing one): the quality weight keeps
+        # a correspondence's vertex only while the mesh around it is finer, and after the clustering
+        # first pass a slide along its tangent plane is cheaper than any other collapse (up to half a
+        # proxy edge)
+        pinned = np.unique(pidx, return_index=True)[1]
+        pv = pv.copy()
+        pv[pidx[pinned]] = v[idx[pinned]]
+        self.proxy_mesh = (pv, pf)
         t2 = time.perf_counter()
         mapped = np.ones(self.n, bool)
         mapped[rep.unreferenced] = False
@@ -445,7 +571,7 @@ class ProxyTransfer:
         self.report = TransferReport(rep, rpt.n_constrained, rpt.n_far, rpt.n_free, rpt.scale, rpt.far_distance,
                                      self.setup_seconds, rpt.n_fading)
         log.info("scan transfer: prepared in %.1f s, proxy of %d vertices in %.1f s, solve set up in %.1f s, "
-                 "mapped back in %.1f s; correspondences moved %.3g target units to the proxy (median)",
+                 "mapped back in %.1f s; proxy vertices moved onto the correspondences by %.3g target units (median)",
                  self.cleaning.seconds, len(pv), self.decimate_seconds, self.solve_seconds, self.map_seconds,
                  float(np.median(self.snap_distance)))
 
