@@ -146,6 +146,9 @@ def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face, m
     face, v, f = dense_face
     if levels == 3:  # 27.6 k vertices, 18 times the proxy's triangles: the clustering first pass runs
         v, f = (np.asarray(a) for a in igl.upsample(v, f)[:2])
+        # rounded as a file's "%.6f" gives: clusters land next to the line between two others, not on
+        # it, and the near-flat triangles made the factorisation fail
+        v = np.round(v, 6)
     clustered = []
     monkeypatch.setattr(scan, "cluster_vertices", lambda *a: clustered.append(1) or cluster_vertices(*a))
     idx = np.arange(0, 468, 2)  # a sparse set of correspondences: the solve must interpolate
@@ -223,23 +226,57 @@ def test_a_flat_triangle_and_the_vertex_only_it_used_are_left_out_of_the_proxy()
     from facemorph.retarget import scan
 
     v, f = grid_sheet(5)
-    # a vertex at the middle of the border edge 0-1, in one flat triangle of its own
-    v = np.vstack([v, 0.5 * (v[0] + v[1])])
-    f = np.vstack([f, [[0, len(v) - 1, 1]]])
+    # a vertex at the middle of the border edge 0-1, and one beside the edge 1-2 (a ten-thousandth of
+    # the edge off it: rounding), each in one flat triangle of its own
+    off = np.cross(v[2] - v[1], [0.0, 0.0, 1.0]) * 1e-4
+    v = np.vstack([v, 0.5 * (v[0] + v[1]), 0.5 * (v[1] + v[2]) + off])
+    f = np.vstack([f, [[0, 25, 1], [1, 26, 2]]])
     pv, pf = scan._without_flat(v, f)
-    assert len(pv) == 25 and len(pf) == len(f) - 1
-    assert np.array_equal(pv, v[:25]) and np.array_equal(pf, f[:-1])
-    grid_v, grid_f = v[:25], f[:-1]
+    assert len(pv) == 25 and len(pf) == len(f) - 2
+    assert np.array_equal(pv, v[:25]) and np.array_equal(pf, f[:-2])
+    grid_v, grid_f = v[:25], f[:-2]
     same = scan._without_flat(grid_v, grid_f)  # nothing flat: the arrays as they were
     assert same[0] is grid_v and same[1] is grid_f
 
 
+def test_two_centres_in_one_cell_each_keep_a_cluster_at_their_own_position():
+    v, f = grid_sheet(9)
+    centres = np.zeros(len(v), bool)
+    a, b = 3 * 9 + 3, 3 * 9 + 5  # two vertices of the interior, two apart: one 8-wide cell holds both
+    centres[[a, b]] = True
+    cv, _cf, label = cluster_vertices(v, f, 8.0, centres=centres)
+    assert label[a] != label[b]
+    assert np.array_equal(cv[label[a]], v[a]) and np.array_equal(cv[label[b]], v[b])
+    # each vertex near them went with the nearer one
+    near = np.flatnonzero(np.isin(label, label[[a, b]]))
+    d = np.linalg.norm(v[near][:, None] - v[[a, b]][None], axis=2)
+    assert np.all(label[near] == label[[a, b]][np.argmin(d, axis=1)])
+
+
+def test_a_cluster_across_a_crease_sits_on_it_not_inside_the_bend():
+    # a sheet bent 40 degrees along the x axis (a lip's margin, gently): both halves' normals lean
+    # to +z, so one cell takes both; their mean lies off the surface, the planes' point on the crease
+    v, f = grid_sheet(9)
+    v[:, 1] -= 4.0
+    tilt = np.radians(40.0)
+    bent = v[:, 1] > 0
+    v[bent] = np.column_stack([v[bent, 0], v[bent, 1] * np.cos(tilt), v[bent, 1] * np.sin(tilt)])
+    cv, _cf, label = cluster_vertices(v, f, 100.0)
+    assert len(cv) == 1
+    planes = [np.array([0.0, 0.0, 1.0]), np.array([0.0, -np.sin(tilt), np.cos(tilt)])]  # both through the x axis
+    mean = v.mean(axis=0)
+    off_mean = max(abs(n @ mean) for n in planes)
+    off_point = max(abs(n @ cv[0]) for n in planes)
+    assert off_mean > 0.5 and off_point < 0.1 * off_mean
+
+
 def test_clustering_validates():
     v, f = grid_sheet(4)
-    for bad, match in [({"cell": 0.0}, "cell"), ({"cell": np.nan}, "cell"), ({"fixed": np.zeros(3, bool)}, "fixed")]:
-        kwargs = {"cell": 1.0, "fixed": None} | bad
+    for bad, match in [({"cell": 0.0}, "cell"), ({"cell": np.nan}, "cell"), ({"fixed": np.zeros(3, bool)}, "fixed"),
+                       ({"centres": np.zeros(3, bool)}, "centres")]:
+        kwargs = {"cell": 1.0, "fixed": None, "centres": None} | bad
         with pytest.raises(ValueError, match=match):
-            cluster_vertices(v, f, kwargs["cell"], kwargs["fixed"])
+            cluster_vertices(v, f, kwargs["cell"], kwargs["fixed"], kwargs["centres"])
     with pytest.raises(ValueError, match="faces"):
         cluster_vertices(v, f + 100, 1.0)
 

@@ -77,9 +77,14 @@ CLUSTER_ABOVE = 8.0
 #: ... on a grid whose cell is this share of the proxy's mean edge (an equilateral mesh of the
 #: piece's area and target triangle count): about four vertices per proxy vertex are left to collapse.
 CLUSTER_CELL = 0.5
-#: A triangle with less area than this share of a square of the clustering's cell (or of the proxy's
-#: mean edge) is flat, and left out of the solve.
-FLAT_SHARE = 1e-9
+#: A clustered or proxy triangle whose height is under this share of its longest edge is flat, and
+#: left out of the solve: a cluster can land on (or, on a file's rounded coordinates, next to) the
+#: line between two others, and one such triangle made the 1.7 M proxy's factorisation fail.
+FLAT_HEIGHT = 1e-3
+#: A cluster's point is its quadric's, pulled toward its vertices' mean by this share of the
+#: quadric's mean eigenvalue: 0.01-1 gave the same error at 1.7 M (12.64-12.66%, against 12.87% at
+#: the mean), with the captured face's topology as source.
+CLUSTER_PULL = 0.1
 #: Vertices closer than this share of the bounding-box diagonal are merged (1e-6 of a 30 cm head is
 #: 0.3 um: float-printing twins; a modelled gap is wider).
 MERGE_REL = 1e-6
@@ -221,29 +226,35 @@ def _prepare(vertices: ArrayLike, faces: ArrayLike, tree: cKDTree | None = None)
     return vs, fs, report, label
 
 
-def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: ArrayLike | None = None
+def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: ArrayLike | None = None,
+                     centres: ArrayLike | None = None
                      ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
     """Vertex clustering that keeps sheets apart: a fast first pass before an edge collapse.
 
     The vertices in one cube of a grid of side ``cell`` whose normals lean toward the same one of the
-    six axis directions, and which are joined by edges inside the cube, become one vertex at their
-    mean. So two surfaces closer than a cell (the upper and the lower lip, an eyelid and the eyeball)
-    are never merged, nor the two sides of a fold (a lip's margin). A triangle that loses a corner is
-    dropped, and a triangle repeated (in either orientation) is kept once. Unlike an edge collapse,
-    clustering may leave non-manifold edges: it serves a proxy's first pass, where the collapse that
-    follows sets the surface. (pymeshlab's ``meshing_decimation_clustering`` and Open3D's
-    ``simplify_vertex_clustering`` cluster by position alone, and join the lips.)
+    six axis directions, and which are joined by edges inside the cube, become one vertex. So two
+    surfaces closer than a cell (the upper and the lower lip, an eyelid and the eyeball) are never
+    merged, nor the two sides of a fold (a lip's margin). The vertex is at the point nearest the
+    planes of the cluster's triangles (Lindstrom 2000, :func:`_quadric_positions`): the mean would
+    cut the corners of a curved surface. A triangle that loses a corner is dropped, a triangle
+    repeated (in either orientation) is kept once, and a flat one (:func:`_flat`) is left out.
+    Unlike an edge collapse, clustering may leave non-manifold edges: it serves a proxy's first pass,
+    where the collapse that follows sets the surface. (pymeshlab's ``meshing_decimation_clustering``
+    and Open3D's ``simplify_vertex_clustering`` cluster by position alone, and join the lips.)
 
     Parameters
     ----------
     vertices : (n, 3) float64; faces : (m, 3) int64.
     cell : the grid's side, in the vertices' units (> 0).
     fixed : (n,) bool, optional. Vertices left as they are, each a cluster of its own.
+    centres : (n,) bool, optional. Vertices that keep their positions as their clusters' points:
+        within two cells of one, the vertices of a cube go with their nearest centre (so two centres
+        never share a cluster).
 
     Returns
     -------
-    (c, 3) float64 the cluster vertices (the fixed ones at their own positions), (m', 3) int64 the
-    triangles on them (in the input's order), and (n,) int64 each input vertex's cluster.
+    (c, 3) float64 the cluster vertices, (m', 3) int64 the triangles on them (in the input's order),
+    and (n,) int64 each input vertex's cluster.
     """
     v = check_vertices("vertices", vertices)
     f = check_faces("faces", faces, len(v))
@@ -259,7 +270,16 @@ def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: 
     normal = igl.per_vertex_normals(v, f)
     axis = np.argmax(np.abs(normal), axis=1)
     side = 2 * axis + (normal[np.arange(len(v)), axis] > 0)
-    key = np.column_stack([np.floor((v - v.min(axis=0)) / cell).astype(np.int64), side])
+    columns = [np.floor((v - v.min(axis=0)) / cell).astype(np.int64), side]
+    anchor = np.zeros(len(v), bool) if centres is None else as_array("centres", centres, bool).reshape(-1)
+    if anchor.shape != (len(v),):
+        raise ValueError(f"centres: expected ({len(v)},) flags, got {anchor.shape}")
+    if anchor.any():
+        from scipy.spatial import cKDTree
+
+        nearest = cKDTree(v[anchor]).query(v, distance_upper_bound=2.0 * cell)[1]
+        columns.append(np.where(nearest < anchor.sum(), nearest, -1))
+    key = np.column_stack(columns)
     # within a cell and a direction, only what edges inside it join: each such group is a cluster
     edges = np.concatenate([f[:, :2], f[:, 1:], f[:, ::2]])
     inside = ~keep[edges[:, 0]] & ~keep[edges[:, 1]] & (key[edges[:, 0]] == key[edges[:, 1]]).all(axis=1)
@@ -267,29 +287,54 @@ def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: 
     label = np.unique(group, return_inverse=True)[1].reshape(-1).astype(np.int64)
     count = np.bincount(label)
     clustered = np.column_stack([np.bincount(label, v[:, i], len(count)) for i in range(3)]) / count[:, None]
+    clustered = _quadric_positions(v, f, label, clustered)
     clustered[label[keep]] = v[keep]  # exactly (a fixed vertex is alone in its cluster)
+    clustered[label[anchor]] = v[anchor]
     tri = label[f]
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 2] != tri[:, 0])]
     first = first_of_equal_rows(np.sort(tri, axis=1))
     tri = tri[first == np.arange(len(tri))]
     # a cluster can land on the line between two others (exactly, on a midpoint-subdivided surface)
-    return clustered, tri[~_flat(clustered, tri, cell)], label
+    return clustered, tri[~_flat(clustered, tri)], label
 
 
-def _flat(vertices: NDArray[np.float64], faces: NDArray[np.int64], size: float) -> NDArray[np.bool_]:
-    """(m,) the triangles with less area than :data:`FLAT_SHARE` of a square of side ``size``: they
-    would give the solve's cotangents an infinity."""
+def _quadric_positions(vertices: NDArray[np.float64], faces: NDArray[np.int64], label: NDArray[np.int64],
+                       mean: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(c, 3) each cluster's point of least squared distance to the planes of its vertices'
+    triangles (area-weighted: Lindstrom 2000), pulled toward its vertices' mean by
+    :data:`CLUSTER_PULL` of the quadric's mean eigenvalue (so a flat cluster stays at its mean)."""
+    corner = vertices[faces]
+    normal = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0])
+    area2 = np.linalg.norm(normal, axis=1)
+    unit = normal / np.maximum(area2, np.finfo(float).tiny)[:, None]
+    outer = (unit[:, :, None] * unit[:, None, :] * area2[:, None, None]).reshape(-1, 9)
+    rhs = unit * (np.einsum("ij,ij->i", unit, corner[:, 0]) * area2)[:, None]
+    from scipy.sparse import csr_matrix
+
+    c, m = len(mean), len(faces)
+    # each triangle's plane counts for the cluster of each of its corners: one sparse sum
+    incidence = csr_matrix((np.ones(3 * m), (label[faces].reshape(-1), np.repeat(np.arange(m), 3))), shape=(c, m))
+    summed = incidence @ np.hstack([outer, rhs])
+    a, b = summed[:, :9].reshape(c, 3, 3), summed[:, 9:]
+    pull = CLUSTER_PULL * np.trace(a, axis1=1, axis2=2) / 3.0 + np.finfo(float).tiny
+    return np.linalg.solve(a + pull[:, None, None] * np.eye(3), (b + pull[:, None] * mean)[:, :, None])[:, :, 0]
+
+
+def _flat(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """(m,) the triangles lower than :data:`FLAT_HEIGHT` of their longest edge: their cotangents
+    would make the solve singular."""
     corner = vertices[faces]
     area2 = np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1)
-    return area2 <= 2.0 * FLAT_SHARE * size**2
+    longest2 = np.max(np.sum((corner - np.roll(corner, 1, axis=1)) ** 2, axis=2), axis=1)
+    return area2 <= FLAT_HEIGHT * longest2
 
 
 def _clustered(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality: NDArray[np.float64],
                target_faces: int) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """The first pass of :func:`_decimate` on a large piece: :func:`cluster_vertices` on a cell of
-    :data:`CLUSTER_CELL` proxy edges, the boundaries (the halves' cut among them) and the
-    correspondences' own vertices with their rings fixed; each cluster's quality the mean of its
-    vertices'."""
+    :data:`CLUSTER_CELL` proxy edges, the boundaries (the halves' cut among them) fixed and the
+    correspondences' own vertices the centres of theirs; each cluster's quality the mean of its
+    vertices' (a correspondence's :data:`KEEP_WEIGHT`)."""
     import igl
 
     corner = vertices[faces]
@@ -298,13 +343,12 @@ def _clustered(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality:
     border = np.zeros(len(vertices), bool)
     on_border = np.asarray(igl.is_border_vertex(faces), bool)
     border[: len(on_border)] = on_border
-    # a correspondence's vertex with its one ring: with the ring in one cluster, its triangles would
-    # all lose a corner and the vertex would be gone
-    ring = np.zeros(len(vertices), bool)
-    ring[faces[(quality >= KEEP_WEIGHT)[faces].any(axis=1)].reshape(-1)] = True
-    fixed = border | ring
-    v, f, label = cluster_vertices(vertices, faces, CLUSTER_CELL * edge, fixed)
+    # a correspondence as a centre, not fixed alone: a fine ring in a coarse mesh made the collapse
+    # slide it along its tangent plane (0.4 points more error)
+    keep = quality >= KEEP_WEIGHT
+    v, f, label = cluster_vertices(vertices, faces, CLUSTER_CELL * edge, border, keep)
     q = np.bincount(label, quality, len(v)) / np.bincount(label, minlength=len(v))
+    q[label[keep]] = KEEP_WEIGHT
     log.debug("proxy first pass: %d vertices clustered to %d (cell %.3g)", len(vertices), len(v), CLUSTER_CELL * edge)
     return v, f, q
 
@@ -397,12 +441,8 @@ def decimate_proxy(vertices: NDArray[np.float64], faces: NDArray[np.int64], keep
 
 def _without_flat(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> tuple[NDArray[np.float64],
                                                                                    NDArray[np.int64]]:
-    """The proxy without flat triangles (:func:`_flat` at its mean edge), and the vertices only they used."""
-    if not len(faces):
-        return vertices, faces
-    corner = vertices[faces]
-    edge = float(np.mean(np.linalg.norm(corner - np.roll(corner, 1, axis=1), axis=2)))
-    flat = _flat(vertices, faces, edge)
+    """The proxy without flat triangles (:func:`_flat`), and the vertices only they used."""
+    flat = _flat(vertices, faces)
     if flat.any():
         log.info("proxy: %d flat triangles left out of the solve", int(flat.sum()))
         return _submesh(vertices, faces, ~flat)
