@@ -261,7 +261,7 @@ def test_a_cluster_across_a_crease_sits_on_it_not_inside_the_bend():
     tilt = np.radians(40.0)
     bent = v[:, 1] > 0
     v[bent] = np.column_stack([v[bent, 0], v[bent, 1] * np.cos(tilt), v[bent, 1] * np.sin(tilt)])
-    cv, _cf, label = cluster_vertices(v, f, 100.0)
+    cv = cluster_vertices(v, f, 100.0)[0]
     assert len(cv) == 1
     planes = [np.array([0.0, 0.0, 1.0]), np.array([0.0, -np.sin(tilt), np.cos(tilt)])]  # both through the x axis
     mean = v.mean(axis=0)
