@@ -236,7 +236,7 @@ def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: 
     surfaces closer than a cell (the upper and the lower lip, an eyelid and the eyeball) are never
     merged, nor the two sides of a fold (a lip's margin). The vertex is at the point nearest the
     planes of the cluster's triangles (Lindstrom 2000, :func:`_quadric_positions`): the mean would
-    cut the corners of a curved surface. A triangle that loses a corner is dropped, a triangle
+    round off a crease (a lip's margin, an eyelid's rim). A triangle that loses a corner is dropped, a triangle
     repeated (in either orientation) is kept once, and a flat one (:func:`_flat`) is left out.
     Unlike an edge collapse, clustering may leave non-manifold edges: it serves a proxy's first pass,
     where the collapse that follows sets the surface. (pymeshlab's ``meshing_decimation_clustering``
@@ -260,9 +260,9 @@ def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: 
     f = check_faces("faces", faces, len(v))
     if not (np.isfinite(cell) and cell > 0):
         raise ValueError(f"cell: expected a grid side > 0, got {cell}")
-    keep = np.zeros(len(v), bool) if fixed is None else as_array("fixed", fixed, bool).reshape(-1)
-    if keep.shape != (len(v),):
-        raise ValueError(f"fixed: expected ({len(v)},) flags, got {keep.shape}")
+    alone = np.zeros(len(v), bool) if fixed is None else as_array("fixed", fixed, bool).reshape(-1)
+    if alone.shape != (len(v),):
+        raise ValueError(f"fixed: expected ({len(v)},) flags, got {alone.shape}")
     if not len(f):
         return v.copy(), f.copy(), np.arange(len(v), dtype=np.int64)
     import igl
@@ -282,13 +282,13 @@ def cluster_vertices(vertices: ArrayLike, faces: ArrayLike, cell: float, fixed: 
     key = np.column_stack(columns)
     # within a cell and a direction, only what edges inside it join: each such group is a cluster
     edges = np.concatenate([f[:, :2], f[:, 1:], f[:, ::2]])
-    inside = ~keep[edges[:, 0]] & ~keep[edges[:, 1]] & (key[edges[:, 0]] == key[edges[:, 1]]).all(axis=1)
+    inside = ~alone[edges[:, 0]] & ~alone[edges[:, 1]] & (key[edges[:, 0]] == key[edges[:, 1]]).all(axis=1)
     group = pieces_of(len(v), np.zeros((0, 3), np.int64), edges[inside])
     label = np.unique(group, return_inverse=True)[1].reshape(-1).astype(np.int64)
     count = np.bincount(label)
     clustered = np.column_stack([np.bincount(label, v[:, i], len(count)) for i in range(3)]) / count[:, None]
     clustered = _quadric_positions(v, f, label, clustered)
-    clustered[label[keep]] = v[keep]  # exactly (a fixed vertex is alone in its cluster)
+    clustered[label[alone]] = v[alone]  # exactly (a fixed vertex is alone in its cluster)
     clustered[label[anchor]] = v[anchor]
     tri = label[f]
     tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 2] != tri[:, 0])]
@@ -583,10 +583,9 @@ class ProxyTransfer:
                 cand = np.arange(len(pv))
             pidx[sel] = cand[cKDTree(pv[cand]).query(v[idx[sel]])[1]]
         self.snap_distance = np.linalg.norm(pv[pidx] - v[idx], axis=1)
-        # ... and that vertex moved onto it (the first of several sharing one): the quality weight keeps
-        # a correspondence's vertex only while the mesh around it is finer, and after the clustering
-        # first pass a slide along its tangent plane is cheaper than any other collapse (up to half a
-        # proxy edge)
+        # ... and that vertex moved onto it (the first of several sharing one): after the clustering
+        # first pass the mesh around a correspondence is as coarse as the rest, and the collapse may
+        # slide it along its tangent plane despite its weight (0.08 cm at most at 1.7 M vertices)
         pinned = np.unique(pidx, return_index=True)[1]
         pv = pv.copy()
         pv[pidx[pinned]] = v[idx[pinned]]
