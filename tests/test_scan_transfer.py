@@ -184,14 +184,15 @@ def grid_sheet(n: int, z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
 
 def test_clustering_a_grid_keeps_the_fixed_vertices_and_gives_clean_triangles():
     v, f = grid_sheet(33)
-    border = (v[:, 0] == 0) | (v[:, 0] == 32) | (v[:, 1] == 0) | (v[:, 1] == 32)
+    row, col = np.divmod(np.arange(len(v)), 33)
+    border = (row == 0) | (row == 32) | (col == 0) | (col == 32)
     cv, cf, label = cluster_vertices(v, f, 4.0, border)
     # the interior's 31 x 31 vertices in cells of 4 x 4 (the cells start at the grid's corner): 8 x 8
     # clusters; the 128 border vertices alone
     assert len(cv) == 64 + 128 and label.shape == (len(v),) and label.max() == len(cv) - 1
     assert np.array_equal(cv[label[border]], v[border])
     assert np.array_equal(np.bincount(label)[label[border]], np.ones(128, int))
-    for c in range(len(cv)):  # each cluster at its vertices' mean
+    for c in range(len(cv)):  # on a plane, the point nearest the triangles' planes is the mean
         np.testing.assert_allclose(cv[c], v[label == c].mean(axis=0), atol=1e-12)
     # no triangle lost a corner or is there twice, and the plane still faces +z
     assert np.all((cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 2] != cf[:, 0]))
@@ -215,7 +216,7 @@ def test_clustering_never_joins_two_close_sheets_nor_the_sides_of_a_fold():
     top[:, 0] = 11.0 - top[:, 0]  # mirrored in x, so its triangles face -z and the two meet at x = 11
     fold_v = np.vstack([a, top])
     fold_f = np.vstack([fa, fb + len(a)])
-    edge = np.flatnonzero(a[:, 0] == 11.0)
+    edge = 11 * 12 + np.arange(12)  # the row x = 11
     fold_f = np.vstack([fold_f, np.column_stack([edge[:-1], edge[1:], edge[:-1] + len(a)]),
                         np.column_stack([edge[1:], edge[1:] + len(a), edge[:-1] + len(a)])])
     label = cluster_vertices(fold_v, fold_f, 4.0)[2]
