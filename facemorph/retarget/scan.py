@@ -303,14 +303,14 @@ def _quadric_positions(vertices: NDArray[np.float64], faces: NDArray[np.int64], 
     """(c, 3) each cluster's point of least squared distance to the planes of its vertices'
     triangles (area-weighted: Lindstrom 2000), pulled toward its vertices' mean by
     :data:`CLUSTER_PULL` of the quadric's mean eigenvalue (so a flat cluster stays at its mean)."""
+    from scipy.sparse import csr_matrix
+
     corner = vertices[faces]
     normal = np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0])
     area2 = np.linalg.norm(normal, axis=1)
     unit = normal / np.maximum(area2, np.finfo(float).tiny)[:, None]
     outer = (unit[:, :, None] * unit[:, None, :] * area2[:, None, None]).reshape(-1, 9)
     rhs = unit * (np.einsum("ij,ij->i", unit, corner[:, 0]) * area2)[:, None]
-    from scipy.sparse import csr_matrix
-
     c, m = len(mean), len(faces)
     # each triangle's plane counts for the cluster of each of its corners: one sparse sum
     incidence = csr_matrix((np.ones(3 * m), (label[faces].reshape(-1), np.repeat(np.arange(m), 3))), shape=(c, m))
@@ -323,8 +323,10 @@ def _quadric_positions(vertices: NDArray[np.float64], faces: NDArray[np.int64], 
 def _flat(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> NDArray[np.bool_]:
     """(m,) the triangles lower than :data:`FLAT_HEIGHT` of their longest edge: their cotangents
     would make the solve singular."""
+    import igl
+
     corner = vertices[faces]
-    area2 = np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1)
+    area2 = igl.doublearea(vertices, faces)
     longest2 = np.max(np.sum((corner - np.roll(corner, 1, axis=1)) ** 2, axis=2), axis=1)
     return area2 <= FLAT_HEIGHT * longest2
 
@@ -337,8 +339,7 @@ def _clustered(vertices: NDArray[np.float64], faces: NDArray[np.int64], quality:
     vertices' (a correspondence's :data:`KEEP_WEIGHT`)."""
     import igl
 
-    corner = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1).sum()
+    area = 0.5 * float(igl.doublearea(vertices, faces).sum())
     edge = np.sqrt(4.0 * area / (np.sqrt(3.0) * max(target_faces, 1)))
     border = np.zeros(len(vertices), bool)
     on_border = np.asarray(igl.is_border_vertex(faces), bool)
