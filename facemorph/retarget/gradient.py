@@ -13,7 +13,7 @@ face areas, ``J_s`` the in-plane gradient of the source displacement on source t
 ``s(t)`` the source triangle closest to target triangle ``t``'s centroid once the source is mapped
 onto the target by the similarity (s, R, t) of the correspondences, and the displacements at the
 correspondences the source's (scaled and turned). The normal equations are the cotangent Laplacian
-``G^T A G``, factorised once (``igl.min_quad_with_fixed``); each shape and coordinate is one
+``G^T A G``, factorised once (:mod:`.quadratic`); each shape and coordinate is one
 back-substitution. Target triangles farther than ``far_distance`` from the source surface, and whole
 pieces without a correspondence, do not deform (gradient zero; a piece with no correspondence stays).
 Duplicate vertices are solved once (as :mod:`.transfer` does); vertex order and count are kept.
@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..meshio import inspect_mesh
 from ..procrustes import weighted_similarity
 from ..validation import as_array, check_faces, check_vertices
+from .quadratic import FixedQuadratic
 from .transfer import TransferReport, constraint_average, default_far_distance, nodes_to_vertices, solve_nodes
 
 log = logging.getLogger(__name__)
@@ -96,9 +97,11 @@ class GradientTransfer:
         fixed = np.setdiff1d(np.union1d(unreached, isolated), cnodes)
         self._cnodes, self._fixed = cnodes, fixed
         known = np.concatenate([cnodes, fixed]).astype(np.int64)
-        self._data = igl.min_quad_with_fixed_data()
-        if igl.min_quad_with_fixed_precompute(q, known, sp.csc_matrix((0, len(nodes))), True, self._data) is False:
-            raise ValueError("target mesh: the Poisson system could not be factorised (degenerate mesh?)")
+        try:
+            self._solve = FixedQuadratic(q, known)
+        except ValueError as err:
+            raise ValueError(f"target mesh: the Poisson system could not be factorised (degenerate mesh?): "
+                             f"{err}") from None
         self._n_nodes, self._local, self._m = len(nodes), local, len(faces)
         self._gs = igl.grad(vs, fs)
         self.report = TransferReport(rep, len(cnodes), len(fixed), len(nodes) - len(known), self._scale,
@@ -109,7 +112,6 @@ class GradientTransfer:
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, n_s, 3) on every
         source vertex (source units)."""
-        import igl
 
         d = as_array("deltas", deltas, np.float64)
         if d.ndim == 2:
@@ -130,5 +132,5 @@ class GradientTransfer:
         moved = self._scale * d[:, self._si] @ r.T
         y_c = self._average @ moved.transpose(1, 0, 2).reshape(len(self._si), 3 * k)
         y = np.vstack([y_c, np.zeros((len(self._fixed), 3 * k))])
-        z = igl.min_quad_with_fixed_solve(self._data, -b, y, np.zeros((0, 3 * k)))
-        return nodes_to_vertices(np.asarray(z).reshape(self._n_nodes, k, 3), self.mesh, self._local)
+        z = self._solve.solve(-b, y)
+        return nodes_to_vertices(z.reshape(self._n_nodes, k, 3), self.mesh, self._local)

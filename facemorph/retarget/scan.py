@@ -472,8 +472,12 @@ class ProxyMap:
         order = np.argsort(point_piece, kind="stable")
         pieces = np.unique(point_piece)
         bounds = np.searchsorted(point_piece[order], pieces, side="left")
-        for j, piece in enumerate(pieces):
-            idx = order[bounds[j] : bounds[j + 1] if j + 1 < len(bounds) else n]
+        ends = np.append(bounds[1:], n)
+        # the largest piece first: its query starts before a solver's factorisation beside it holds the
+        # GIL (cholespy's does), and runs on through it
+        for j in np.argsort(bounds - ends, kind="stable"):
+            piece = pieces[j]
+            idx = order[bounds[j] : ends[j]]
             fsel = proxy_faces[face_piece == piece]
             if not len(fsel):  # the piece vanished in the proxy (a speck): the whole proxy
                 fsel = proxy_faces

@@ -11,9 +11,9 @@ energy on the target surface with ``x[c_i]`` fixed:
 
 The source displacements are first brought into the target frame by the similarity that best maps
 the source points onto the corresponding target vertices (so a target in metres or turned sideways
-gets deltas in its own units and axes). The quadratic is factorised once by
-``igl.min_quad_with_fixed_precompute`` and every shape is one back-substitution (all shapes and all
-three coordinates go in one right-hand side).
+gets deltas in its own units and axes). The quadratic is factorised once (:mod:`.quadratic`,
+CHOLMOD's supernodal Cholesky) and every shape is one back-substitution (all shapes and all three
+coordinates go in one right-hand side).
 
 Vertices the correspondences cannot reach stay still (``far="still"``) or follow the best rigid motion
 of the constrained points (``far="rigid"``): whole components without a correspondence (eyeballs,
@@ -40,6 +40,7 @@ from ..memory import ordinary_pages
 from ..meshio import MeshReport, inspect_mesh
 from ..procrustes import weighted_similarity
 from ..validation import as_array, check_faces, check_vertices
+from .quadratic import FixedQuadratic
 
 log = logging.getLogger(__name__)
 
@@ -215,10 +216,11 @@ class DeformationTransfer:
             self._far_nodes = far_nodes
             known = np.concatenate([cnodes, far_nodes]).astype(np.int64)
         self._known = known
-        self._data = igl.min_quad_with_fixed_data()
-        ok = igl.min_quad_with_fixed_precompute(q, known, sp.csc_matrix((0, len(nodes))), True, self._data)
-        if ok is False:
-            raise ValueError("target mesh: the smoothness system could not be factorised (degenerate mesh?)")
+        try:
+            self._solve = FixedQuadratic(q, known)
+        except ValueError as err:
+            raise ValueError(f"target mesh: the smoothness system could not be factorised (degenerate mesh?): "
+                             f"{err}") from None
         self._n_nodes = len(nodes)
         self.report = TransferReport(rep, len(cnodes), len(far_nodes), len(nodes) - len(known), self._scale,
                                      self.far_distance, time.perf_counter() - t0, len(fading))
@@ -229,7 +231,6 @@ class DeformationTransfer:
     @ordinary_pages()
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, c, 3) at the correspondences."""
-        import igl
 
         y_c = self._constrained(deltas)
         k = y_c.shape[1] // 3
@@ -242,8 +243,8 @@ class DeformationTransfer:
             pos = self._v[self._nodes[self._fading]]
             b[self._fading] = -self._fade[:, None] * self._rigid_at(y_c.reshape(-1, k, 3), pos).transpose(
                 1, 0, 2).reshape(len(pos), k * 3)
-        z = igl.min_quad_with_fixed_solve(self._data, b, y, np.zeros((0, k * 3)))
-        out = nodes_to_vertices(np.asarray(z).reshape(self._n_nodes, k, 3), self.mesh, self._local)
+        z = self._solve.solve(b, y)
+        out = nodes_to_vertices(z.reshape(self._n_nodes, k, 3), self.mesh, self._local)
         if self.far == "rigid" and len(self.mesh.unreferenced):
             unref = self.mesh.unreferenced
             out[:, unref] = self._rigid_at(y_c.reshape(-1, k, 3), self._v[unref])

@@ -1,0 +1,89 @@
+"""A quadratic energy minimised with some values fixed: the factorised solve the transfers share.
+
+Minimise ``1/2 z^T Q z + z^T b`` over ``z`` (n, r) with ``z[known] = y``. On the free rows ``u`` that
+is ``Q_uu z_u = -(b_u + Q_uk y)``: ``Q_uu`` is factorised once, by CHOLMOD's supernodal Cholesky (the
+``cholespy`` package), and each solve is one blocked back-substitution for all r columns. The
+biharmonic transfer's 159 columns (53 shapes x 3 coordinates) on a 52,000-vertex proxy: 1.0 s against
+libigl's simplicial ``min_quad_with_fixed_solve``'s 3.1 s, the factorisation 1.1 against 0.9 s
+(2026-12-20, ``benchmarks/scan_transfer.py``'s proxy). Same problem as ``igl.min_quad_with_fixed``
+without equality constraints, for a ``Q`` positive definite on the free rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from ..validation import as_array
+
+
+class FixedQuadratic:
+    """``Q`` factorised on its free rows once; :meth:`solve` for any ``b`` and fixed values ``y``.
+
+    Parameters
+    ----------
+    q : (n, n) sparse, symmetric, positive definite on the rows not in ``known`` (only its lower
+        triangle is read by the factorisation; the product with the fixed values uses all of it).
+    known : (c,) int64, distinct row indices whose values are fixed.
+
+    Raises
+    ------
+    ValueError
+        If ``q`` is not square, ``known`` is out of range or repeated, or ``Q_uu`` is not positive
+        definite (a degenerate mesh, or a free piece with nothing fixed).
+    """
+
+    def __init__(self, q: sp.spmatrix, known: ArrayLike) -> None:
+        from cholespy import CholeskySolverD, MatrixType
+
+        if not sp.issparse(q) or q.ndim != 2 or q.shape[0] != q.shape[1]:
+            raise ValueError(f"q: expected a square sparse matrix, got {type(q).__name__} of shape {np.shape(q)}")
+        n = q.shape[0]
+        k = as_array("known", known, np.int64).reshape(-1)
+        if len(k) and (k.min() < 0 or k.max() >= n):
+            raise ValueError(f"known: expected row indices in [0, {n}), got {k.min()}..{k.max()}")
+        if len(np.unique(k)) != len(k):
+            raise ValueError(f"known: expected distinct indices, got {len(k) - len(np.unique(k))} repeated")
+        free = np.ones(n, bool)
+        free[k] = False
+        self.n, self.known, self.free = n, k, np.flatnonzero(free)
+        rows = sp.csr_matrix(q)[self.free]
+        self._q_uk = rows[:, k].tocsr()
+        self._solver = None
+        if len(self.free):
+            q_uu = sp.tril(rows[:, self.free]).tocsc()  # CHOLMOD reads the lower triangle: half the copy
+            q_uu.sort_indices()
+            try:
+                self._solver = CholeskySolverD(len(self.free), q_uu.indptr.astype(np.int32),
+                                               q_uu.indices.astype(np.int32), q_uu.data, MatrixType.CSC)
+            except ValueError as err:  # cholespy's "Matrix is not positive definite!"
+                raise ValueError(f"q: expected positive definite on the {len(self.free)} free rows, "
+                                 f"the Cholesky factorisation failed ({err})") from None
+
+    def solve(self, b: ArrayLike | None, y: ArrayLike) -> NDArray[np.float64]:
+        """(n, r) the minimiser: ``b`` (n, r) the linear term (None: zero), ``y`` (c, r) the fixed values."""
+        yk = as_array("y", y, np.float64)
+        yk = yk[:, None] if yk.ndim == 1 else yk
+        if yk.ndim != 2 or len(yk) != len(self.known):
+            raise ValueError(f"y: expected ({len(self.known)}, r) fixed values, got shape {yk.shape}")
+        r = yk.shape[1]
+        rhs = -(self._q_uk @ yk) if len(self.known) else np.zeros((len(self.free), r))
+        if b is not None:
+            bb = as_array("b", b, np.float64)
+            bb = bb[:, None] if bb.ndim == 1 else bb
+            if bb.shape != (self.n, r):
+                raise ValueError(f"b: expected shape ({self.n}, {r}), got {bb.shape}")
+            rhs -= bb[self.free]
+        z = np.empty((self.n, r))
+        z[self.known] = yk
+        if self._solver is not None:
+            out = np.empty((len(self.free), r))
+            self._solver.solve(np.ascontiguousarray(rhs), out)
+            z[self.free] = out
+        return z
+
+
+def minimise_with_fixed(q: sp.spmatrix, known: ArrayLike, b: ArrayLike | None, y: ArrayLike) -> NDArray[np.float64]:
+    """One call: :class:`FixedQuadratic` (``q``, ``known``) then :meth:`~FixedQuadratic.solve` (``b``, ``y``)."""
+    return FixedQuadratic(q, known).solve(b, y)
