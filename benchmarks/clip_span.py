@@ -7,6 +7,10 @@ and the held-out RMS median (mm, against the observed landmarks) is measured for
 
 - the model's bounded fit (what the blendshape table reports), and its shapes fitted unbounded (plain
   least squares on the effective deltas: the span alone, no box);
+- the same number of shapes free to move the whole face, with the model's bounded weights: the
+  effective deltas refitted to the training half by alternating the bounded fit and least squares
+  (:data:`BOUNDED_ROUNDS` rounds, from the model's own; what the box alone allows, without the
+  groups);
 - the best signed model with the same shapes' vertex groups: the effective deltas ``W_j (.) D_j`` and
   unbounded weights fitted to the training half by alternating least squares, from the model's own
   shapes and from random ones (:data:`RESTARTS`, :data:`ALS_ROUNDS` rounds each), the lowest
@@ -22,6 +26,7 @@ Usage: python benchmarks/clip_span.py
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.blendshapes import clip_sets, group_labels
 from benchmarks.common import shared_data, table, write_results
-from facemorph.blendshapes import autogen, fit_sequence
+from facemorph.blendshapes import BlendshapeModel, autogen, fit_sequence
 from facemorph.canonical import load_canonical_face
 from facemorph.metrics import pca_reconstruction, rms_mm
 
@@ -39,6 +44,8 @@ COMPONENTS = 6
 #: The signed, grouped reference: random starts besides the model's own shapes, and rounds of each.
 RESTARTS = 3
 ALS_ROUNDS = 100
+#: Rounds of the bounded whole-face reference (the bounded fit is the slow half).
+BOUNDED_ROUNDS = 8
 #: Ridge of the per-vertex delta solve, relative (a vertex that no shape's group reaches stays solvable).
 ALS_RIDGE = 1e-9
 
@@ -63,6 +70,22 @@ def grouped_signed(masks: np.ndarray, deltas: np.ndarray, train: np.ndarray, neu
     return deltas
 
 
+def whole_face_bounded(model: BlendshapeModel, train: np.ndarray) -> BlendshapeModel:
+    """The model's shapes freed of their vertex groups (one group, weight 1 everywhere), their deltas
+    refitted to ``train`` by alternating :func:`fit_sequence` (the model's bounds) and least squares."""
+    k, n0 = model.n_shapes, model.neutral
+    free = BlendshapeModel(neutral=n0, faces=model.faces, group_weights=np.ones((1, model.n_vertices)),
+                           group_names=["whole face"], deltas=model.effective_deltas(), names=list(model.names),
+                           shape_group=np.zeros(k, np.int64))
+    x = (train - n0).reshape(len(train), -1)
+    for _ in range(BOUNDED_ROUNDS):
+        a = np.nan_to_num(fit_sequence(free, train).weights.astype(np.float64))
+        ata = a.T @ a
+        deltas = np.linalg.solve(ata + ALS_RIDGE * np.trace(ata) * np.eye(k), a.T @ x)
+        free = replace(free, deltas=deltas.reshape(k, -1, 3))
+    return free
+
+
 def median_rms(recon: np.ndarray, frames: np.ndarray) -> float:
     return float(np.median(rms_mm(recon, frames)))
 
@@ -75,6 +98,8 @@ def clip_row(name: str, frames: np.ndarray, faces: np.ndarray) -> dict:
     held = fit_sequence(model, test)
     bounded = model.evaluate(np.nan_to_num(held.weights.astype(np.float64)))
     unbounded, _ = unbounded_fit(model.effective_deltas().reshape(k, -1), test, n0)
+    free = whole_face_bounded(model, train)
+    freed = median_rms(free.evaluate(np.nan_to_num(fit_sequence(free, test).weights.astype(np.float64))), test)
     masks = model.group_weights[model.shape_group]
     rng = np.random.default_rng(0)
     starts = [model.deltas] + [0.1 * rng.normal(size=model.deltas.shape) for _ in range(RESTARTS)]
@@ -94,12 +119,13 @@ def clip_row(name: str, frames: np.ndarray, faces: np.ndarray) -> dict:
     return {"clip": name, "train frames": split, "shapes k": k,
             "model, bounded": round(median_rms(bounded, test), 3),
             "model's shapes, unbounded": round(median_rms(unbounded, test), 3),
+            "whole-face shapes, bounded": round(freed, 3),
             "best signed, the same groups": round(grouped, 3),
             "PCA k": round(pca[1], 3), "PCA 2k": round(pca[2], 3), "PCA 4k": round(pca[4], 3),
             "PCA, the whole span": round(median_rms(pca_reconstruction(train, test, n0, full), test), 3),
-            "x PCA k (bounded / unbounded / best signed)": f"{median_rms(bounded, test) / pca[1]:.2f} / "
-                                                           f"{median_rms(unbounded, test) / pca[1]:.2f} / "
-                                                           f"{grouped / pca[1]:.2f}",
+            "x PCA k (bounded / unbounded / whole-face bounded / best signed)":
+                f"{median_rms(bounded, test) / pca[1]:.2f} / {median_rms(unbounded, test) / pca[1]:.2f} / "
+                f"{freed / pca[1]:.2f} / {grouped / pca[1]:.2f}",
             "top components' largest group share": " ".join(f"{max(sh):.2f}" for sh in shares),
             "energy of the top components": " ".join(f"{x:.2f}" for x in (s[:COMPONENTS] ** 2 / (s**2).sum())),
             "_shares": shares}
