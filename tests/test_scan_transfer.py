@@ -136,7 +136,7 @@ def test_transfer_onto_a_messy_target_keeps_its_vertex_count_and_order():
     assert np.abs(rigid[0, 470:473]).max() > 0
 
 
-@pytest.mark.parametrize(("levels", "size", "first_pass"), [(2, 1500, False), (3, 3000, True)],
+@pytest.mark.parametrize(("levels", "size", "first_pass"), [(2, 1900, False), (3, 3000, True)],
                          ids=["collapse", "clustered-then-collapse"])
 def test_the_proxy_agrees_with_the_full_solve_on_a_subdivided_face(dense_face, monkeypatch, levels, size, first_pass):
     import igl
@@ -543,8 +543,9 @@ def test_the_halves_decimated_at_once_join_into_one_surface(dense_face, monkeypa
     _face, v, f = dense_face
     idx = np.arange(0, 468, 2)
     monkeypatch.setattr(scan, "PARALLEL_VERTICES", 1000)  # the two-process path on a small mesh
-    pv, pf = scan.decimate_proxy(v, f, v[idx], 1500)
-    assert 0.7 * 1500 < len(pv) < 1.3 * 1500
+    # each half under CLUSTER_ABOVE times its target: the collapse alone, which keeps the correspondences
+    pv, pf = scan.decimate_proxy(v, f, v[idx], 1900)
+    assert 0.7 * 1900 < len(pv) < 1.3 * 1900
     # joined at the cut: one connected surface, no vertex twice, every correspondence kept exactly
     assert scan.pieces_of(len(pv), pf).max() == 0
     assert len(np.unique(pv, axis=0)) == len(pv)

@@ -72,8 +72,9 @@ KEEP_WEIGHT = 1e4
 PARALLEL_VERTICES = 400_000
 #: A piece with more than this many times the triangles it is decimated to is first clustered
 #: (:func:`cluster_vertices`): the collapse's cost is linear in what it removes, and at 1.7 M vertices
-#: it took 23 s of a 40 s run.
-CLUSTER_ABOVE = 8.0
+#: it took 23 s of a 40 s run. At 4 rather than 8 the 420 k head's (5x) is clustered too: its
+#: decimation 5.1-6.2 s instead of 10.4-10.8 s, 18.33% error instead of 18.42%.
+CLUSTER_ABOVE = 4.0
 #: ... on a grid whose cell is this share of the proxy's mean edge (an equilateral mesh of the
 #: piece's area and target triangle count): about four vertices per proxy vertex are left to collapse.
 CLUSTER_CELL = 0.5
