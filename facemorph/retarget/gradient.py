@@ -112,7 +112,6 @@ class GradientTransfer:
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, n_s, 3) on every
         source vertex (source units)."""
-
         d = as_array("deltas", deltas, np.float64)
         if d.ndim == 2:
             d = d[None]

@@ -231,7 +231,6 @@ class DeformationTransfer:
     @ordinary_pages()
     def transfer(self, deltas: ArrayLike) -> NDArray[np.float64]:
         """Target deltas (k, n, 3), target units and axes, from source deltas (k, c, 3) at the correspondences."""
-
         y_c = self._constrained(deltas)
         k = y_c.shape[1] // 3
         y_far = np.zeros((len(self._far_nodes), k * 3))
