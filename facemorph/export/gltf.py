@@ -132,8 +132,10 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
         acc = g.Accessor(bufferView=len(gltf.bufferViews) - 1, componentType=ctype, count=len(array), type=kind)
         if minmax:
             flat = array.reshape(len(array), -1)
-            acc.min = [float(x) for x in flat.min(axis=0)]
-            acc.max = [float(x) for x in flat.max(axis=0)]
+            # column by column: NumPy's axis-0 reduction of an (n, 3) array is 12x slower than three
+            # strided columns' (7 s of a 1.7 M-vertex GLB's 30)
+            acc.min = [float(flat[:, c].min()) for c in range(flat.shape[1])]
+            acc.max = [float(flat[:, c].max()) for c in range(flat.shape[1])]
         gltf.accessors.append(acc)
         return len(gltf.accessors) - 1
 
