@@ -145,10 +145,14 @@ class VertexNormals:
         self.incident = (np.argsort(corners, kind="stable") // 3).astype(np.int64)
         self.start = np.concatenate([[0], np.cumsum(np.bincount(corners, minlength=n_vertices))]).astype(np.int64)
 
-    def __call__(self, vertices: NDArray[np.floating]) -> NDArray[np.float64]:
-        """(n, 3) the normals of the shape ``vertices`` (n, 3) (any units)."""
+    def __call__(self, vertices: NDArray[np.floating], out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """(n, 3) the normals of the shape ``vertices`` (n, 3) (any units); into ``out`` (n, 3)
+        float64 C-contiguous when given (a loop over shapes reuses it: no fresh pages per shape)."""
         v = np.ascontiguousarray(check_vertices("vertices", vertices, self.n_vertices, allow_nan=True))
-        out = np.empty_like(v)
+        if out is None:
+            out = np.empty_like(v)
+        elif out.shape != v.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError(f"out: expected a C-contiguous {v.shape} float64 array, got {out.dtype} {out.shape}")
         _compiled_normals()(v, self.faces, self.start, self.incident, out)
         return out
 

@@ -50,6 +50,17 @@ def test_evaluate_is_linear_in_weights(field_model):
     assert np.allclose(lhs, rhs)
 
 
+def test_one_effective_delta_is_a_row_of_all_of_them(field_model):
+    every = field_model.effective_deltas()
+    buffer = np.empty((468, 3))
+    for j in range(field_model.n_shapes):
+        assert np.array_equal(field_model.effective_delta(j), every[j])
+        assert field_model.effective_delta(j, out=buffer) is buffer and np.array_equal(buffer, every[j])
+    for bad in (np.empty((467, 3)), np.empty((468, 3), np.float32)):
+        with pytest.raises(ValueError, match=r"out: expected a \(468, 3\) float64 array"):
+            field_model.effective_delta(0, out=bad)
+
+
 def test_noise_free_combinations_recovered_exactly(field_model):
     rng = np.random.default_rng(1)
     solver = BoundedSolver(field_model)

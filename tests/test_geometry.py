@@ -186,7 +186,13 @@ def test_vertex_normals_are_the_area_weighted_sum_of_their_triangles():
     moved = v + 0.3 * np.sin(v[:, [1, 2, 0]])
     for shape in (v, moved):
         assert np.allclose(normals(shape), oracle(shape), atol=1e-12)
+    # into a buffer made once (the GLB writer's loop over shapes): the same normals, in that buffer
+    buffer = np.empty_like(v)
+    assert normals(moved, out=buffer) is buffer and np.allclose(buffer, oracle(moved), atol=1e-12)
     with pytest.raises(ValueError, match="vertices"):
         normals(v[:-1])
+    for bad in (np.empty((len(v) - 1, 3)), np.empty((len(v), 3), np.float32), np.empty((3, len(v))).T):
+        with pytest.raises(ValueError, match="out: expected a C-contiguous"):
+            normals(v, out=bad)
     with pytest.raises(ValueError, match="faces"):
         VertexNormals(f, 10)

@@ -97,10 +97,12 @@ class BlendshapeModel:
         """(k, n, 3): each delta times its group's per-vertex weight, W[g_j][:, None] * D_j."""
         return self.group_weights[self.shape_group][:, :, None] * self.deltas
 
-    def effective_delta(self, j: int) -> NDArray[np.float64]:
+    def effective_delta(self, j: int, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """(n, 3): shape ``j``'s row of :meth:`effective_deltas`, without the (k, n, 3) array (gigabytes
-        for a scan-size rig)."""
-        return self.group_weights[self.shape_group[j]][:, None] * self.deltas[j]
+        for a scan-size rig); into ``out`` (n, 3) float64 when given (a loop over shapes reuses it)."""
+        if out is not None and (out.shape != (self.n_vertices, 3) or out.dtype != np.float64):
+            raise ValueError(f"out: expected a ({self.n_vertices}, 3) float64 array, got {out.dtype} {out.shape}")
+        return np.multiply(self.group_weights[self.shape_group[j]][:, None], self.deltas[j], out=out)
 
     def evaluate(self, weights: ArrayLike) -> NDArray[np.float64]:
         """S(a) for weights (k,) -> (n, 3), or (T, k) -> (T, n, 3)."""

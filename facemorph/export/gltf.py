@@ -146,13 +146,25 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     nrm = accessor(take(base_normals).astype(np.float32), g.VEC3, g.FLOAT, ARRAY)
     idx = accessor(out_faces.astype(np.uint32).reshape(-1), g.SCALAR, g.UNSIGNED_INT, ELEMENT, minmax=True)
     targets = []
-    for j in range(model.n_shapes):  # one effective shape at a time: a scan's k x n x 3 is gigabytes
-        d = model.effective_delta(j)
+    # one effective shape at a time (a scan's k x n x 3 is gigabytes), in buffers made once: fresh
+    # arrays for each shape cost 5-7 s of page faults at 1.7 M vertices
+    delta, shape, shape_normals = (np.empty((model.n_vertices, 3)) for _ in range(3))
+    delta_out, normals_out = (np.empty((n_out, 3), np.float32) for _ in range(2))
+    gathered = None if source is None else np.empty((n_out, 3))
+    for j in range(model.n_shapes):
+        model.effective_delta(j, out=delta)
         # each shape's normals too (as NORMAL deltas): a viewer then shades the expression, not the neutral
-        dn = take(normals(model.neutral + d) - base_normals).astype(np.float32)
-        targets.append({"POSITION": accessor((take(d) * CM_TO_M).astype(np.float32), g.VEC3, g.FLOAT, ARRAY,
-                                             minmax=True),
-                        "NORMAL": accessor(dn, g.VEC3, g.FLOAT, ARRAY)})
+        normals(np.add(model.neutral, delta, out=shape), out=shape_normals)
+        np.subtract(shape_normals, base_normals, out=shape_normals)
+        delta *= CM_TO_M
+        if source is None:
+            np.copyto(delta_out, delta)
+            np.copyto(normals_out, shape_normals)
+        else:  # the GLB's vertices, split at the seams
+            np.copyto(delta_out, np.take(delta, source, axis=0, out=gathered))
+            np.copyto(normals_out, np.take(shape_normals, source, axis=0, out=gathered))
+        targets.append({"POSITION": accessor(delta_out, g.VEC3, g.FLOAT, ARRAY, minmax=True),
+                        "NORMAL": accessor(normals_out, g.VEC3, g.FLOAT, ARRAY)})
     attributes = g.Attributes(POSITION=pos, NORMAL=nrm)
     pbr = g.PbrMetallicRoughness(baseColorFactor=[*map(float, material.base_colour), 1.0],
                                  metallicFactor=float(material.metallic), roughnessFactor=float(material.roughness))
