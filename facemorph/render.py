@@ -128,9 +128,10 @@ def look_at(eye: NDArray[np.float64], centre: NDArray[np.float64], up: NDArray[n
 
 class VertexNormals:
     """Area-weighted unit vertex normals of any number of shapes of one triangle mesh: the vertex ->
-    triangle incidence is built once, each call is one compiled pass over the vertices (both cores;
-    0.1 s at 1.7 M vertices, where the one-call NumPy sum took 1 s). A vertex on no triangle gets
-    (0, 0, 0).
+    triangle incidence and a face-normal buffer are made once, each call is two compiled passes, the
+    faces' cross products then each vertex's sum (both cores; 73 ms at 1.7 M vertices, where one pass
+    over the vertices, each recomputing its triangles' products, took 135 ms and the one-call NumPy
+    sum 1 s). A vertex on no triangle gets (0, 0, 0). The buffer makes an instance one thread's.
 
     Parameters
     ----------
@@ -144,6 +145,7 @@ class VertexNormals:
         self.n_vertices = int(n_vertices)
         self.incident = (np.argsort(corners, kind="stable") // 3).astype(np.int64)
         self.start = np.concatenate([[0], np.cumsum(np.bincount(corners, minlength=n_vertices))]).astype(np.int64)
+        self._face_normals = np.empty((len(f), 3))
 
     def __call__(self, vertices: NDArray[np.floating], out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """(n, 3) the normals of the shape ``vertices`` (n, 3) (any units); into ``out`` (n, 3)
@@ -153,7 +155,7 @@ class VertexNormals:
             out = np.empty_like(v)
         elif out.shape != v.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
             raise ValueError(f"out: expected a C-contiguous {v.shape} float64 array, got {out.dtype} {out.shape}")
-        _compiled_normals()(v, self.faces, self.start, self.incident, out)
+        _compiled_normals()(v, self.faces, self.start, self.incident, self._face_normals, out)
         return out
 
 
@@ -164,23 +166,27 @@ def vertex_normals(v: NDArray[np.float64], f: NDArray[np.int64]) -> NDArray[np.f
 
 @functools.cache
 def _compiled_normals():
-    """Per vertex, the sum of its triangles' cross products, normalised (numba, disk-cached)."""
+    """Each face's cross product, then per vertex their sum, normalised (numba, disk-cached)."""
     from .kernels import parallel_numba
 
     numba = parallel_numba()
 
     @numba.njit(parallel=True, cache=True)
-    def normals(v, faces, start, incident, out):  # pragma: no cover - compiled
+    def normals(v, faces, start, incident, face_normals, out):  # pragma: no cover - compiled
+        for t in numba.prange(len(faces)):
+            a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+            ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+            wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+            face_normals[t, 0] = uy * wz - uz * wy
+            face_normals[t, 1] = uz * wx - ux * wz
+            face_normals[t, 2] = ux * wy - uy * wx
         for i in numba.prange(len(start) - 1):
             sx = sy = sz = 0.0
             for p in range(start[i], start[i + 1]):
                 t = incident[p]
-                a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
-                ux, uy, uz = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
-                wx, wy, wz = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
-                sx += uy * wz - uz * wy
-                sy += uz * wx - ux * wz
-                sz += ux * wy - uy * wx
+                sx += face_normals[t, 0]
+                sy += face_normals[t, 1]
+                sz += face_normals[t, 2]
             norm = max(np.sqrt(sx * sx + sy * sy + sz * sz), 1e-12)
             out[i, 0], out[i, 1], out[i, 2] = sx / norm, sy / norm, sz / norm
 
