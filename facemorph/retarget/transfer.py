@@ -237,8 +237,9 @@ class DeformationTransfer:
         if self.far == "rigid" and len(self._far_nodes):
             y_far = self._rigid_far(y_c.reshape(-1, k, 3)).reshape(len(self._far_nodes), k * 3)
         y = np.vstack([y_c, y_far])
-        b = np.zeros((self._n_nodes, k * 3))
+        b = None  # no linear term: the fade pulls toward zero
         if self.far == "rigid" and len(self._fading):  # the fade pulls toward the rigid motion
+            b = np.zeros((self._n_nodes, k * 3))
             pos = self._v[self._nodes[self._fading]]
             b[self._fading] = -self._fade[:, None] * self._rigid_at(y_c.reshape(-1, k, 3), pos).transpose(
                 1, 0, 2).reshape(len(pos), k * 3)
