@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import ctypes
+import logging
+
 import igl
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from facemorph.retarget.quadratic import FixedQuadratic, minimise_with_fixed
+from facemorph.retarget.quadratic import FixedQuadratic, c_stdout_to_log, minimise_with_fixed
 
 #: A direct solve of a well-conditioned system agrees with another to round-off (relative).
 SOLVE_REL = 1e-9
@@ -97,3 +100,25 @@ def test_validators():
         solver.solve(None, np.zeros((3, 1)))
     with pytest.raises(ValueError, match=r"b: expected shape \(10, 1\)"):
         solver.solve(np.zeros((9, 1)), np.zeros((2, 1)))
+
+
+def test_a_failed_factorisation_prints_nothing(capfd):
+    """CHOLMOD's own warning (C's printf on standard output) does not stand beside the error."""
+    with pytest.raises(ValueError, match="q: expected positive definite"):
+        FixedQuadratic(path_laplacian(10) - 0.5 * sp.eye(10), [0])
+    out, err = capfd.readouterr()
+    assert out == ""
+    assert err == ""
+
+
+def test_c_output_routed_by_prefix(capfd, caplog):
+    """Lines with the prefix go to the log, any other C output through to standard output, in order."""
+    libc = ctypes.CDLL(None)
+    print("before", flush=True)
+    with caplog.at_level(logging.DEBUG, logger="facemorph.retarget.quadratic"):
+        with c_stdout_to_log("CHOLMOD"):
+            libc.printf(b"kept\n")
+            libc.printf(b"CHOLMOD warning: routed\n")
+    print("after", flush=True)
+    assert capfd.readouterr().out == "before\nkept\nafter\n"
+    assert [r.getMessage() for r in caplog.records] == ["CHOLMOD warning: routed"]

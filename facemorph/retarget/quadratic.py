@@ -11,11 +11,65 @@ without equality constraints, for a ``Q`` positive definite on the free rows.
 
 from __future__ import annotations
 
+import ctypes
+import logging
+import os
+import sys
+import tempfile
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ..validation import as_array
+
+log = logging.getLogger(__name__)
+
+#: One redirection of the process's standard output at a time (two would restore each other's).
+_STDOUT_LOCK = threading.Lock()
+
+
+def _flush_c_stdio() -> None:
+    """Flush C's stdio buffers (a ``printf`` to a pipe or file waits in them)."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):  # no C library to reach (CDLL(None) is POSIX's)
+        pass
+
+
+@contextmanager
+def c_stdout_to_log(prefix: str) -> Iterator[None]:
+    """Route what C code prints on the process's standard output (file descriptor 1) meanwhile:
+    lines starting with ``prefix`` to this module's log (debug), any other line back to standard output.
+
+    CHOLMOD prints its warnings with ``printf`` ("CHOLMOD warning: not positive definite. file: ...")
+    beside the ``ValueError`` the factorisation raises: a stray line on a command's standard output,
+    where the batch and capture commands print JSON.
+    """
+    with _STDOUT_LOCK:
+        try:
+            sys.stdout.flush()
+        except (AttributeError, OSError, ValueError):  # no Python stdout, or a closed one
+            pass
+        _flush_c_stdio()
+        saved = os.dup(1)
+        with tempfile.TemporaryFile() as caught:
+            os.dup2(caught.fileno(), 1)
+            try:
+                yield
+            finally:
+                _flush_c_stdio()
+                os.dup2(saved, 1)
+                os.close(saved)
+                caught.seek(0)
+                for line in caught.read().decode(errors="replace").splitlines(keepends=True):
+                    if line.startswith(prefix):
+                        log.debug("%s", line.rstrip())
+                    else:
+                        os.write(1, line.encode())
 
 
 class FixedQuadratic:
@@ -55,8 +109,9 @@ class FixedQuadratic:
             q_uu = sp.tril(rows[:, self.free]).tocsc()  # CHOLMOD reads the lower triangle: half the copy
             q_uu.sort_indices()
             try:
-                self._solver = CholeskySolverD(len(self.free), q_uu.indptr.astype(np.int32),
-                                               q_uu.indices.astype(np.int32), q_uu.data, MatrixType.CSC)
+                with c_stdout_to_log("CHOLMOD"):  # its warning beside the error below
+                    self._solver = CholeskySolverD(len(self.free), q_uu.indptr.astype(np.int32),
+                                                   q_uu.indices.astype(np.int32), q_uu.data, MatrixType.CSC)
             except ValueError as err:  # cholespy's "Matrix is not positive definite!"
                 raise ValueError(f"q: expected positive definite on the {len(self.free)} free rows, "
                                  f"the Cholesky factorisation failed ({err})") from None
