@@ -122,6 +122,29 @@ def test_a_glb_over_the_formats_4_gib_is_refused_and_nothing_is_written(tmp_path
     assert list(tmp_path.iterdir()) == []  # no GLB, no temporary file left
 
 
+def test_a_glb_whose_json_outgrows_its_room_moves_the_binary_chunk_and_stays_valid(tmp_path, monkeypatch,
+                                                                                   caplog):
+    """The binary chunk is written in place after room for the JSON; JSON longer than the room
+    foreseen moves it along, and the file is the same GLB (valid, the same arrays)."""
+    from facemorph.export import gltf
+
+    s = _session()
+    with caplog.at_level("WARNING", logger="facemorph.export.gltf"):
+        roomy = write_glb(tmp_path / "roomy.glb", s.model, s.weights, s.timestamps, s.pose)
+    assert not caplog.records  # the room foreseen was enough
+    monkeypatch.setattr(gltf, "JSON_ROOM_BASE", 0)
+    monkeypatch.setattr(gltf, "JSON_ROOM_PER_SHAPE", 0)
+    with caplog.at_level("WARNING", logger="facemorph.export.gltf"):
+        tight = write_glb(tmp_path / "tight.glb", s.model, s.weights, s.timestamps, s.pose)
+    assert "moving the" in caplog.text
+    report = validate(tight)
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+    a, b = read_glb(roomy), read_glb(tight)
+    for key in ("neutral", "deltas", "faces", "normals", "weights", "rotation", "translation"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["roomy.glb", "tight.glb"]
+
+
 def test_a_glb_split_at_uv_seams_gathers_each_shape_and_shades_smoothly_across_them(tmp_path):
     from facemorph.export.material import textured
     from facemorph.render import vertex_normals

@@ -15,9 +15,10 @@ viewer (the face frame already is). Frames without a face hold the last pose, we
 
 from __future__ import annotations
 
-import shutil
+import logging
 import struct
 import tempfile
+from contextlib import ExitStack
 from pathlib import Path
 from typing import IO
 
@@ -31,21 +32,38 @@ from ..validation import check_faces
 from .animation import gaze_quaternions, pose_tracks, weight_track
 from .material import Material, skin_material
 
+log = logging.getLogger(__name__)
+
 CM_TO_M = 0.01
 INTERPOLATIONS = ("LINEAR", "STEP")
 
 
 #: GLB's lengths are 32-bit: a file holds at most this many bytes.
 GLB_MAX_BYTES = 2**32 - 1
+#: The GLB header (magic, version, length) and a chunk's header (length, type), bytes.
+GLB_HEADER, CHUNK_HEADER = 12, 8
+#: Room left for the JSON chunk before the binary one is written (bytes): this much, plus per shape
+#: (two accessors with 24-character bounds, two buffer views, its target and weight: ~600 at 1.7 M
+#: vertices) and 6 per character of its name (JSON's \uXXXX escapes). Unused room is JSON whitespace.
+JSON_ROOM_BASE, JSON_ROOM_PER_SHAPE = 16384, 1536
+
+
+def json_room(model: BlendshapeModel, material: Material) -> int:
+    """Bytes to leave for a GLB's JSON chunk (a multiple of 4): more than :func:`write_glb` writes,
+    so that the binary chunk can be written in place as it is made."""
+    room = JSON_ROOM_BASE + JSON_ROOM_PER_SHAPE * model.n_shapes
+    room += 6 * (sum(len(n) for n in model.names) + len(material.name))
+    return room + -room % 4
 
 
 class _Blob:
-    """The GLB binary chunk, 4-byte aligned views, written as it grows to an unnamed temporary file
-    beside the output: a scan-size rig's chunk is gigabytes, and no copy of it is held in memory."""
+    """A glTF binary chunk, 4-byte aligned views, written as it grows to ``file`` from byte ``start``:
+    a scan-size rig's chunk is gigabytes, and no copy of it is held in memory or on disk. For a GLB,
+    ``file`` is the output and ``start`` leaves :func:`json_room` for the JSON chunk before it."""
 
-    def __init__(self, folder: Path) -> None:
-        self.file = tempfile.TemporaryFile(dir=folder)
-        self.size = 0
+    def __init__(self, file: IO[bytes], start: int = 0) -> None:
+        self.file, self.start, self.size = file, start, 0
+        file.seek(start)
 
     def add(self, array: NDArray) -> tuple[int, int]:
         pad = -self.size % 4
@@ -59,24 +77,45 @@ class _Blob:
         return offset, raw.nbytes
 
     def read(self) -> bytes:
-        self.file.seek(0)
-        return self.file.read()
+        self.file.seek(self.start)
+        return self.file.read(self.size)
 
-    def write_glb(self, fh: IO[bytes], json_text: str) -> None:
-        """The GLB container: header, the JSON chunk (space-padded), this binary chunk (zero-padded)."""
+    def finish_glb(self, json_text: str) -> None:
+        """The GLB container around the binary chunk in place: header, the JSON chunk (padded with
+        spaces to the room left for it), the binary chunk's header and zero padding."""
         body = json_text.encode("utf-8")
-        body += b" " * (-len(body) % 4)
+        room = self.start - GLB_HEADER - 2 * CHUNK_HEADER
+        if len(body) > room:  # more than json_room foresaw: move the binary chunk along (a copy)
+            need = len(body) + -len(body) % 4
+            log.warning("GLB: the JSON chunk needs %d bytes, %d were left: moving the %.0f MB binary chunk",
+                        len(body), room, self.size / 1e6)
+            self._move(need - room)
+            room = need
         pad = -self.size % 4
-        total = 12 + 8 + len(body) + 8 + self.size + pad
+        total = self.start + self.size + pad
         if total > GLB_MAX_BYTES:
             raise ValueError(f"model: a GLB holds at most 4 GiB (32-bit lengths); this one needs {total / 2**30:.1f} "
                              "GiB: fewer shapes or vertices, or USD")
-        fh.write(struct.pack("<4sII", b"glTF", 2, total))
-        fh.write(struct.pack("<I4s", len(body), b"JSON") + body)
-        fh.write(struct.pack("<I4s", self.size + pad, b"BIN\0"))
-        self.file.seek(0)
-        shutil.copyfileobj(self.file, fh, 16 * 2**20)
+        fh = self.file
+        fh.seek(self.start + self.size)
         fh.write(b"\0" * pad)
+        fh.truncate()
+        fh.seek(0)
+        fh.write(struct.pack("<4sII", b"glTF", 2, total))
+        fh.write(struct.pack("<I4s", room, b"JSON") + body + b" " * (room - len(body)))
+        fh.write(struct.pack("<I4s", self.size + pad, b"BIN\0"))
+
+    def _move(self, by: int, step: int = 16 * 2**20) -> None:
+        """Move the binary chunk ``by`` bytes toward the end of the file, last part first."""
+        end = self.size
+        while end > 0:
+            begin = max(0, end - step)
+            self.file.seek(self.start + begin)
+            part = self.file.read(end - begin)
+            self.file.seek(self.start + by + begin)
+            self.file.write(part)
+            end = begin
+        self.start += by
 
 
 #: Eye node names, in facemorph.gaze's eye order (the subject's left, then right).
@@ -116,13 +155,41 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
         raise ValueError(f"material.texcoords: expected ({n_out}, 2) for the GLB's vertices, "
                          f"got {np.shape(material.texcoords)}")
 
-    def take(a: NDArray) -> NDArray:
-        return a if source is None else a[source]
-
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
     path = Path(path)
-    blob = _Blob(path.parent)
+    embedded = path.suffix.lower() == ".gltf"  # JSON with the buffer embedded as a data URI
+    with ExitStack() as stack:
+        if embedded:
+            blob = _Blob(stack.enter_context(tempfile.TemporaryFile(dir=path.parent)))
+        else:  # the binary chunk straight into the output, after room for the JSON (no copy)
+            blob = _Blob(stack.enter_context(atomic_write(path, "w+b")), GLB_HEADER + 2 * CHUNK_HEADER
+                         + json_room(model, material))  # read too, should the JSON need more room
+        gltf = _document(blob, model, material, source, out_faces, weights, times, pose, interpolation, gaze,
+                         eye_centres)
+        if not embedded:
+            blob.finish_glb(gltf.gltf_to_json(separators=(",", ":"), indent=None))
+            return path
+        gltf.set_binary_blob(blob.read())
+    gltf.convert_buffers(g.BufferFormat.DATAURI)
+    with atomic_write(path, "w") as fh:
+        fh.write(gltf.gltf_to_json())
+    return path
+
+
+def _document(blob: _Blob, model: BlendshapeModel, material: Material, source: NDArray[np.integer] | None,
+              out_faces: NDArray[np.integer], weights: NDArray[np.floating] | None,
+              times: NDArray[np.floating] | None, pose: NDArray[np.floating] | None, interpolation: str,
+              gaze: NDArray[np.floating] | None, eye_centres: NDArray[np.floating] | None):
+    """:func:`write_glb`'s glTF document (a ``pygltflib.GLTF2``), each array added to ``blob`` as it is
+    made; ``source`` the model's vertex of each GLB vertex, or None (the same vertices)."""
+    import pygltflib as g
+
+    n_out = model.n_vertices if source is None else len(source)
+
+    def take(a: NDArray) -> NDArray:
+        return a if source is None else a[source]
+
     gltf = g.GLTF2(asset=g.Asset(generator="facemorph", version="2.0"), scene=0)
     ARRAY, ELEMENT = 34962, 34963
 
@@ -223,16 +290,7 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
         if anim.channels:
             gltf.animations.append(anim)
     gltf.buffers.append(g.Buffer(byteLength=blob.size))
-    with blob.file:
-        if path.suffix.lower() == ".gltf":  # JSON with the buffer embedded as a data URI
-            gltf.set_binary_blob(blob.read())
-            gltf.convert_buffers(g.BufferFormat.DATAURI)
-            with atomic_write(path, "w") as fh:
-                fh.write(gltf.gltf_to_json())
-            return path
-        with atomic_write(path) as fh:
-            blob.write_glb(fh, gltf.gltf_to_json(separators=(",", ":"), indent=None))
-    return path
+    return gltf
 
 
 def write_session_glb(path: str | Path, session, interpolation: str = "LINEAR", shapes_only: bool = False,
