@@ -65,11 +65,11 @@ def c_stdout_to_log(prefix: str) -> Iterator[None]:
                 os.dup2(saved, 1)
                 os.close(saved)
                 caught.seek(0)
-                for line in caught.read().decode(errors="replace").splitlines(keepends=True):
-                    if line.startswith(prefix):
-                        log.debug("%s", line.rstrip())
+                for line in caught.read().splitlines(keepends=True):  # bytes: passed on as they came
+                    if line.startswith(prefix.encode()):
+                        log.debug("%s", line.decode(errors="replace").rstrip())
                     else:
-                        os.write(1, line.encode())
+                        os.write(1, line)
 
 
 class FixedQuadratic:
