@@ -20,7 +20,7 @@ import struct
 import tempfile
 from contextlib import ExitStack
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +31,9 @@ from ..render import VertexNormals
 from ..validation import check_faces
 from .animation import gaze_quaternions, pose_tracks, weight_track
 from .material import Material, skin_material
+
+if TYPE_CHECKING:
+    import pygltflib
 
 log = logging.getLogger(__name__)
 
@@ -180,8 +183,9 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
 def _document(blob: _Blob, model: BlendshapeModel, material: Material, source: NDArray[np.integer] | None,
               out_faces: NDArray[np.integer], weights: NDArray[np.floating] | None,
               times: NDArray[np.floating] | None, pose: NDArray[np.floating] | None, interpolation: str,
-              gaze: NDArray[np.floating] | None, eye_centres: NDArray[np.floating] | None):
-    """:func:`write_glb`'s glTF document (a ``pygltflib.GLTF2``), each array added to ``blob`` as it is
+              gaze: NDArray[np.floating] | None, eye_centres: NDArray[np.floating] | None
+              ) -> pygltflib.GLTF2:
+    """:func:`write_glb`'s glTF document, each array added to ``blob`` as it is
     made; ``source`` the model's vertex of each GLB vertex, or None (the same vertices)."""
     import pygltflib as g
 
