@@ -102,7 +102,6 @@ class _Blob:
         fh = self.file
         fh.seek(self.start + self.size)
         fh.write(b"\0" * pad)
-        fh.truncate()
         fh.seek(0)
         fh.write(struct.pack("<4sII", b"glTF", 2, total))
         fh.write(struct.pack("<I4s", room, b"JSON") + body + b" " * (room - len(body)))
@@ -157,7 +156,6 @@ def write_glb(path: str | Path, model: BlendshapeModel, weights: NDArray[np.floa
     if material.texcoords is not None and len(material.texcoords) != n_out:
         raise ValueError(f"material.texcoords: expected ({n_out}, 2) for the GLB's vertices, "
                          f"got {np.shape(material.texcoords)}")
-
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
     path = Path(path)
