@@ -30,11 +30,18 @@ from facemorph.retarget.matching import match_by_geometry
 from facemorph.retarget.transfer import DeformationTransfer
 
 
-def farthest_points(points: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
-    """Indices of ``k`` points by farthest-point sampling, starting from a seeded random point."""
-    rng = np.random.default_rng(seed)
-    chosen = [int(rng.integers(len(points)))]
-    dist = np.linalg.norm(points - points[chosen[0]], axis=1)
+def farthest_points(points: np.ndarray, k: int, seed: int = 0, taken: np.ndarray | None = None) -> np.ndarray:
+    """Indices of ``k`` points by farthest-point sampling, starting from a seeded random point, or, given
+    ``taken`` (p, 3), from the point farthest from those (samples added to ones already there)."""
+    if taken is None:
+        chosen = [int(np.random.default_rng(seed).integers(len(points)))]
+        dist = np.linalg.norm(points - points[chosen[0]], axis=1)
+    else:
+        from scipy.spatial import cKDTree
+
+        dist = cKDTree(taken).query(points)[0]
+        chosen = [int(np.argmax(dist))]
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[0]], axis=1))
     for _ in range(k - 1):
         nxt = int(np.argmax(dist))
         chosen.append(nxt)

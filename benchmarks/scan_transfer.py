@@ -41,6 +41,12 @@ ORACLE_NEIGHBOURS = 16
 #: ICT head, with the canonical triangles) lie past its outline: under the chin, toward the ears, up
 #: the forehead (cm).
 OUTLINE_CM = 1.0
+#: True samples added past the outline in the motion table's information rows: how much of what the
+#: captured face cannot see would have to be known for the error goal (<= 10%).
+PAST_SAMPLES = (25, 50)
+#: Ridge weights tried for the prediction of those samples from the rig's other shapes (the strongest
+#: pins them still).
+RIDGES = (0.001, 0.01, 0.1, 1.0, 10.0, 1000.0)
 
 
 def ict_cached(shared: Path) -> dict[str, np.ndarray]:
@@ -129,6 +135,43 @@ def source_surface_interpolation(neutral: np.ndarray, deltas: np.ndarray, corr: 
     return out
 
 
+def with_samples_past(neutral: np.ndarray, corr: np.ndarray, past: np.ndarray, n: int) -> np.ndarray:
+    """``corr`` and ``n`` more face-region vertices ``past`` the outline (mask), by farthest-point
+    sampling away from ``corr``: where the source would need motion it does not have."""
+    pool = np.flatnonzero(past)
+    return np.concatenate([corr, pool[farthest_points(neutral[pool], n, taken=neutral[corr])]])
+
+
+def predicted_from_other_shapes(source: np.ndarray, extra: np.ndarray, names: list[str],
+                                ridge: float = 0.1) -> np.ndarray:
+    """(s, e, 3) the ``extra`` deltas (s, e, 3) of each shape predicted from its ``source`` deltas
+    (s, c, 3) by ridge regression on the other shapes, the shape's left/right twin left out too (a
+    prior learned from the rig's other expressions; ``ridge`` relative to the Gram matrix's mean
+    diagonal)."""
+    x, y = source.reshape(len(source), -1), extra.reshape(len(extra), -1)
+    out = np.empty_like(y)
+    for i, name in enumerate(names):
+        twin = name[:-1] + {"L": "R", "R": "L"}[name[-1]] if name[-2:] in ("_L", "_R") else name
+        keep = [j for j, other in enumerate(names) if other not in (name, twin)]
+        gram = x[keep] @ x[keep].T
+        alpha = np.linalg.solve(gram + ridge * np.trace(gram) / len(keep) * np.eye(len(keep)), y[keep])
+        out[i] = x[i] @ x[keep].T @ alpha
+    return out.reshape(extra.shape)
+
+
+def best_prediction(dt, deltas: np.ndarray, corr: np.ndarray, extra: np.ndarray, names: list[str]) -> np.ndarray:
+    """(s, n, 3) the transfer ``dt`` (on ``corr`` then ``extra``) with the ``extra`` motion predicted by
+    :func:`predicted_from_other_shapes`, at the ridge of :data:`RIDGES` with the lowest true error."""
+    best, best_error = None, np.inf
+    for ridge in RIDGES:
+        pred = dt.transfer(np.concatenate(
+            [deltas[:, corr], predicted_from_other_shapes(deltas[:, corr], deltas[:, extra], names, ridge)], axis=1))
+        error = errors(pred, deltas)[1].mean()
+        if error < best_error:
+            best, best_error = pred, error
+    return best
+
+
 def outline_points(pred: np.ndarray, true: np.ndarray, past: np.ndarray) -> float:
     """Of the mean relative error (as :func:`retarget.errors`), the points the vertices ``past`` the
     captured face's outline contribute (face-region mask)."""
@@ -140,7 +183,9 @@ def outline_points(pred: np.ndarray, true: np.ndarray, past: np.ndarray) -> floa
 def motion_rows(shared: Path) -> list[dict]:
     """Biharmonic against gradient (deformation) transfer onto the 26 k ICT head, with two sources:
     468 farthest-point samples (no triangles: biharmonic only), and ICT sampled in the captured
-    face's 468-vertex topology (benchmarks/ict.py), the mesh a capture gives."""
+    face's 468-vertex topology (benchmarks/ict.py), the mesh a capture gives; then bounds and
+    information rows, which read the truth: the local oracle, and the motion at a few true samples
+    past the captured face's outline, given or predicted from the rig's other shapes."""
     from ict import canonical_correspondences
 
     from facemorph.canonical import load_canonical_face
@@ -170,6 +215,16 @@ def motion_rows(shared: Path) -> list[dict]:
         f"oracle: {ORACLE_NEIGHBOURS} nearest correspondences mixed by weights fitted to the truth, the "
         "468-vertex face topology": lambda: local_oracle(d["neutral"], d["deltas"], canon),
     }
+    for n in PAST_SAMPLES:
+        c = with_samples_past(d["neutral"], canon, past, n)
+        runs[f"information: biharmonic, the 468-vertex face topology and {n} true samples past its outline (reads "
+             "the truth there)"] = lambda c=c: DeformationTransfer(
+            d["neutral"], d["faces"], c, d["neutral"][c]).transfer(d["deltas"][:, c])
+    c = with_samples_past(d["neutral"], canon, past, PAST_SAMPLES[0])
+    runs[f"the same {PAST_SAMPLES[0]} samples' motion predicted from the other shapes (ridge regression on the "
+         "source's, each shape and its twin left out; the best ridge, read from the truth)"] = \
+        lambda: best_prediction(DeformationTransfer(d["neutral"], d["faces"], c, d["neutral"][c]), d["deltas"],
+                                canon, c[len(canon):], names)
     rows = []
     for label, fn in runs.items():
         t0 = time.perf_counter()
