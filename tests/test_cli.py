@@ -143,11 +143,12 @@ def test_frame_ranges_are_refused_by_their_own_flag(tmp_path, capsys, monkeypatc
 
 @pytest.mark.parametrize("verb", ["capture", "batch"])
 def test_the_generation_flags_reach_the_capture_generator(verb):
-    from facemorph.cli import _capture_settings, build_parser
+    from facemorph.cli import build_parser
+    from facemorph.cli.capture_verbs import capture_settings
 
     args = build_parser().parse_args([verb, "clip.mp4", "-o", "out", "--source", "delta", "--smoothing", "0.25",
                                       "--lip-fit", "2", "--overdrive", "1.5"])
-    generation = _capture_settings(args).generation()
+    generation = capture_settings(args).generation()
     assert generation.source == "delta" and generation.smoothing == pytest.approx(0.25)
     assert generation.lip_fit == pytest.approx(2.0) and generation.overdrive == pytest.approx(1.5)
 
@@ -238,7 +239,8 @@ def test_join_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypat
     behaviour) turns join_growth on for autogen and for a capture's settings; off by default."""
     import facemorph.blendshapes as blendshapes
     from facemorph.canonical import load_canonical_face
-    from facemorph.cli import _make_capture_settings, build_parser
+    from facemorph.cli import build_parser
+    from facemorph.cli.capture_verbs import make_capture_settings
 
     face = load_canonical_face()
     seq = tmp_path / "seq.npz"
@@ -252,7 +254,7 @@ def test_join_growth_reaches_the_generation_settings(tmp_path, capsys, monkeypat
     capsys.readouterr()
     parser = build_parser()
     for flags, expected in (([], False), (["--join-growth"], True)):
-        settings = _make_capture_settings(parser.parse_args(["capture", "clip.mp4", "-o", "s.npz", *flags]))
+        settings = make_capture_settings(parser.parse_args(["capture", "clip.mp4", "-o", "s.npz", *flags]))
         assert settings.join_growth is expected and settings.generation().join_growth is expected
 
 

@@ -1,0 +1,7 @@
+"""``python -m facemorph.cli``: the ``facemorph`` command."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
