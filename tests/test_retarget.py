@@ -373,6 +373,14 @@ def test_cli_transfer_match_retarget(tmp_path, source, dense, capsys):
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "x.npz").exists()
+    # the npz is written beside the GLB (a worker thread): when it fails, no GLB is left either
+    (tmp_path / "folder.npz").mkdir()
+    assert main(["transfer", str(model_path), "--target", str(mesh), "--auto", "-o", str(tmp_path / "folder.npz"),
+                 "--glb", str(tmp_path / "x.glb")]) == 2
+    err = capsys.readouterr().err
+    assert "folder.npz" in err and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x.glb").exists() and sorted(p.name for p in (tmp_path / "folder.npz").iterdir()) == []
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
     rig = load_rig(tmp_path / "t.npz")
     assert rig.n_vertices == len(dense[0]) and np.ptp(rig.neutral[:, 1]) > 10  # now in cm
     assert main(["match", str(model_path), "--target-model", str(tmp_path / "t.npz"), "-o",
