@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .common import FLAG_OF, UserError, emit, flag_error, log, make_parent, progress, session_path
+
+if TYPE_CHECKING:
+    from ..capture import CaptureSettings
 
 
 def _make_tracker(args: argparse.Namespace):
@@ -95,14 +98,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def capture_settings(args: argparse.Namespace):
+def capture_settings(args: argparse.Namespace) -> CaptureSettings:
+    """:func:`make_capture_settings` with the defaults, a bad value reported by its flag."""
     try:
         return make_capture_settings(args)
     except ValueError as exc:
         raise flag_error(exc) from None
 
 
-def make_capture_settings(args: argparse.Namespace, base: dict[str, Any] | None = None):
+def make_capture_settings(args: argparse.Namespace, base: dict[str, Any] | None = None) -> CaptureSettings:
     """The capture settings from the flags a verb has; the others from ``base`` (a session's own
     settings) or the defaults."""
     from dataclasses import fields
@@ -147,7 +151,9 @@ class _StopOnSignal:
             signal.signal(sig, old)
 
 
-def run_capture(input_spec: str, output: Path, settings, resume: bool = False, freeze: bool = False) -> dict[str, Any]:
+def run_capture(input_spec: str, output: Path, settings: CaptureSettings, resume: bool = False,
+                freeze: bool = False) -> dict[str, Any]:
+    """The capture job with a progress bar, stopped cleanly by SIGINT/SIGTERM: the session's summary."""
     from ..capture import capture
 
     bar = progress(None, "capture")

@@ -8,7 +8,10 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 #: The command's one-line description (``facemorph --help``).
 DESCRIPTION = "The ``facemorph`` command line: a thin layer over the library."
@@ -24,7 +27,9 @@ class UserError(Exception):
     """A problem with what the user asked for: reported as one line, exit status 2."""
 
 
-def progress(total: int | None, desc: str, enabled: bool | None = None):
+def progress(total: int | None, desc: str, enabled: bool | None = None) -> tqdm:
+    """A frame counter on stderr (``total`` None or <= 0: open-ended); ``enabled`` default: when
+    stderr is a terminal."""
     from tqdm import tqdm
 
     if enabled is None:
@@ -34,6 +39,7 @@ def progress(total: int | None, desc: str, enabled: bool | None = None):
 
 
 def emit(args: argparse.Namespace, summary: dict[str, Any], line: str) -> None:
+    """A verb's result: ``line`` to the log (stderr), and ``summary`` as JSON on stdout with ``--json``."""
     log.info("%s", line)
     if getattr(args, "json", False):
         print(json.dumps(summary, sort_keys=True))
