@@ -6,7 +6,7 @@ The capture wires the stages, each a module of its own that declares what it tak
   and tongue-out scores, MediaPipe's 52 ARKit scores;
 - :mod:`~facemorph.geometry`: image landmarks -> head pose, metric mesh (468) and iris (10) in cm;
 - :mod:`~facemorph.filters`: One-Euro filtering of the metric mesh and iris together;
-- neutral calibration (:mod:`~facemorph.blendshapes.neutral`), from the first seconds;
+- :mod:`~facemorph.neutral_stage`: the first seconds' frames buffered, the neutral chosen from them;
 - :mod:`~facemorph.readings`: iris and MediaPipe's scores -> the gaze and the reading of the rig's
   named shapes, against the neutral's (the eyeball centres calibrated on it);
 - :mod:`~facemorph.blendshapes.generation`: the bounded fit, growing the model by its policy;
@@ -40,12 +40,12 @@ from threadpoolctl import threadpool_limits
 from . import __version__
 from .blendshapes.generation import AutoGenerator, GenerationSettings, initial_model
 from .blendshapes.model import BlendshapeModel
-from .blendshapes.neutral import estimate_neutral
 from .canonical import NUM_VERTICES, load_canonical_face
 from .filters import DEFAULT_BETA, DEFAULT_MIN_CUTOFF_HZ, IRIS_BETA, OneEuroFilter
 from .gaze import EyeModel
 from .geometry import DEFAULT_VERTICAL_FOV_DEG, NUM_WITH_IRIS, FaceGeometry
 from .landmark_stage import LandmarkPacket, LandmarkStage
+from .neutral_stage import NeutralStage
 from .occlusion import COVERED_TEXTURE_RATIO, mouth_texture
 from .readings import RigReadings
 from .session import Session
@@ -216,14 +216,13 @@ class Capture:
         self.generator: AutoGenerator | None = None
         self.readings = RigReadings()  # the gaze and the named shapes' readings, and their calibration
         self.neutral_frames = np.zeros(0, np.int64)
-        # (row, image landmarks, t, mouth texture) of the frames before the neutral
-        self._pending: list[tuple[int, NDArray[np.float32], float, float]] = []
+        # a neutral file is read here; a resumed take keeps its own neutral (set by _resume)
+        self.neutral_stage = NeutralStage(settings.neutral if resume is None else "auto", settings.neutral_seconds)
         self._rows = TakeRows()
         self._landmarks: list[NDArray[np.float32]] = []
         self._metric_keep: dict[int, NDArray[np.float32]] = {}
         self._metric_rows: list[int] = []
         self._store: FrameStore | None = None
-        self._neutral_fixed: NDArray[np.float64] | None = None
         self.image_size = (0, 0)
         self.offset_t = 0.0
         #: the newest fitted frame: metric landmarks (468, 3) cm, its FitResult, its iris points
@@ -238,8 +237,6 @@ class Capture:
         self.covered_frames = 0
         if resume is not None:
             self._resume(resume)
-        elif settings.neutral not in ("auto",) and not settings.neutral.lstrip("-").isdigit():
-            self._neutral_fixed = load_neutral(settings.neutral)
 
     # --- set-up -----------------------------------------------------------------------------------
 
@@ -263,7 +260,7 @@ class Capture:
         return self.stage
 
     def _resume(self, s: Session) -> None:
-        self._neutral_fixed = s.model.neutral
+        self.neutral_stage.fixed = s.model.neutral
         self._rows.load(s)
         ref = s.provenance.get("mouth_texture_ref")
         self._texture_ref = float(ref) if isinstance(ref, int | float) else float("nan")
@@ -330,7 +327,7 @@ class Capture:
             prior = template_prior(model, self.settings.rig_transfer)
         driven = tuple(n for n in EYE_LOOK_NAMES if n in prior)  # the gaze sets them, not the mesh
         settings = self.settings.generation()
-        if self._neutral_fixed is not None:  # a given neutral (a file, a resumed take, "set neutral now") stays
+        if self.neutral_stage.fixed is not None:  # a given neutral (a file, a resumed take, "set neutral now") stays
             settings = replace(settings, rebase_neutral=False)
         self.generator = AutoGenerator(model, settings, prior=prior, driven=driven)
         self.generator.generate = self.settings.generate
@@ -386,13 +383,13 @@ class Capture:
         st.seconds["arkit"] += t2 - t1
         if self.generator is None:
             row = self._record(t, True)
-            self._pending.append((row, item.landmarks, t, self._texture))
+            self.neutral_stage.add(row, item.landmarks, t, self._texture)
         else:
             row = self._fit(metric, iris, geom.pose[0], t, arkit=item.arkit)
         self._rows.set("tongue_out", row, item.tongue_out)
         if item.arkit is not None:
             self._rows.set("arkit", row, item.arkit)
-        if self.generator is None and self._calibration_ready():
+        if self.generator is None and self.neutral_stage.ready(len(self._rows)):
             self._calibrate()
         st.seconds["fit"] += time.perf_counter() - t2
 
@@ -434,8 +431,8 @@ class Capture:
         studio's "set neutral now"); frames already recorded keep their old weights. The eyes are
         calibrated again from the newest frame (the subject is taken to look at the camera)."""
         model, prior = self._new_model(check_vertices("metric", metric, NUM_VERTICES))
-        self._neutral_fixed = model.neutral
-        self._pending.clear()
+        self.neutral_stage.fixed = model.neutral
+        self.neutral_stage.clear()
         self._texture_ref = self._texture
         self._start_generator(model, prior)
         if self.last_iris is not None and self.last_pose is not None:
@@ -447,62 +444,35 @@ class Capture:
             self._metric_rows = []
         log.info("neutral set from frame %d", self.neutral_frames[0])
 
-    def _calibration_ready(self) -> bool:
-        if self._neutral_fixed is not None:
-            return True
-        spec = self.settings.neutral
-        if spec.lstrip("-").isdigit():
-            return len(self._rows) > int(spec)
-        span = self._pending[-1][2] - self._pending[0][2]
-        return span >= self.settings.neutral_seconds
-
     def _calibrate(self) -> None:
         """Set the neutral (and the eyeball centres) from the buffered frames, then fit them all."""
-        if not self._pending:
-            return
         w, h = self.image_size
-        lm = np.stack([p[1] for p in self._pending]).astype(np.float64)
-        canon = self._geometry_for(w, h).solve_sequence(lm)
-        if self._neutral_fixed is not None:
-            neutral, used = self._neutral_fixed, np.zeros(0, np.int64)
-        elif self.settings.neutral.lstrip("-").isdigit():
-            want = int(self.settings.neutral)
-            rows = [p[0] for p in self._pending]
-            j = int(np.argmin(np.abs(np.array(rows) - want)))
-            neutral, used = canon.metric[j], np.array([rows[j]])
-            if rows[j] != want:
-                log.warning("frame %d has no face; using frame %d as the neutral", want, rows[j])
-        else:
-            neutral, used_local = estimate_neutral(canon.metric)
-            used = np.array([self._pending[i][0] for i in used_local], np.int64)
-        self.neutral_frames = used
-        rows = np.array([p[0] for p in self._pending])
+        choice = self.neutral_stage.choose(self._geometry_for(w, h))
+        if choice is None:
+            return
+        self.neutral_frames = choice.used
         if self.readings.arkit_rest is None:  # MediaPipe's reading of the neutral frames: its scores' zero
-            self.readings.calibrate_scores(self._rows.get("arkit", used if len(used) else rows))
-        texture = np.array([p[3] for p in self._pending], np.float64)
-        of_neutral = np.isin(rows, used)
-        tex = texture[of_neutral] if of_neutral.any() else texture
-        self._texture_ref = float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
-        log.info("neutral set from %d frame(s)", max(len(used), 1))
-        model, prior = self._new_model(np.asarray(neutral, np.float64))
-        if (self.settings.relax_neutral and prior and self.readings.arkit_rest is not None
-                and self._neutral_fixed is None):
+            self.readings.calibrate_scores(self._rows.get("arkit", choice.used if len(choice.used) else choice.rows))
+        self._texture_ref = choice.texture_ref
+        log.info("neutral set from %d frame(s)", max(len(choice.used), 1))
+        given = self.neutral_stage.fixed is not None
+        model, prior = self._new_model(choice.neutral)
+        if self.settings.relax_neutral and prior and self.readings.arkit_rest is not None and not given:
             model, prior = self._relaxed(model, prior)
         self._start_generator(model, prior)
         # refine the geometry against the user's own neutral, calibrate the eyes on the neutral frames
         # (a resumed take keeps its eyes), and fit the buffered frames
-        geom = self.geometry.solve_sequence(lm)
+        geom = self.geometry.solve_sequence(choice.landmarks)
         if self.readings.eyes is None:
-            sel = of_neutral if of_neutral.any() else np.ones(len(rows), bool)
+            sel = choice.of_neutral if choice.of_neutral.any() else np.ones(len(choice.rows), bool)
             self.readings.calibrate_eyes(geom.iris[sel], geom.pose[sel])
         self.filter.reset()
         self.iris_filter.reset()
-        for (row, _, t, tex_i), metric, iris, pose in zip(self._pending, geom.metric, geom.iris, geom.pose,
-                                                           strict=True):
-            arkit = self._rows.get("arkit", row)
-            self._fit(self.filter.filter(metric, t), self.iris_filter.filter(iris, t), pose, t, row, tex_i,
-                      arkit if np.isfinite(arkit).all() else None)
-        self._pending.clear()
+        for row, t, tex_i, metric, iris, pose in zip(choice.rows, choice.times, choice.textures, geom.metric,
+                                                     geom.iris, geom.pose, strict=True):
+            arkit = self._rows.get("arkit", int(row))
+            self._fit(self.filter.filter(metric, t), self.iris_filter.filter(iris, t), pose, float(t), int(row),
+                      float(tex_i), arkit if np.isfinite(arkit).all() else None)
 
     # --- the end ----------------------------------------------------------------------------------
 
@@ -510,7 +480,7 @@ class Capture:
         """Calibrate with what there is (a short take), refine the shapes, refit every frame."""
         if self.covered_frames:
             log.info("%d frames with the mouth covered did not grow the model", self.covered_frames)
-        if self.generator is None and self._pending:
+        if self.generator is None and len(self.neutral_stage):
             self._calibrate()
         if self.generator is None:
             return
@@ -603,20 +573,6 @@ def _model_hashes() -> dict[str, str]:
     from .models import MODELS
 
     return {name: spec.onnx_sha256 for name, spec in MODELS.items()}
-
-
-def load_neutral(spec: str) -> NDArray[np.float64]:
-    """A neutral (468, 3) cm from a file: an npz with ``neutral``, a model or a session."""
-    from .files import load_npz
-
-    data = load_npz(spec)
-    for key in ("neutral", "model.neutral"):
-        if key in data:
-            v = np.asarray(data[key], np.float64)
-            if v.shape != (NUM_VERTICES, 3) or not np.isfinite(v).all():
-                raise ValueError(f"{spec}: {key}: expected ({NUM_VERTICES}, 3) finite cm, got {v.shape}")
-            return v
-    raise ValueError(f"{spec}: no 'neutral' array (expected a neutral, model or session npz)")
 
 
 def capture(input: str | Path | FrameSource, output: str | Path | None = None, settings: CaptureSettings | None = None,
