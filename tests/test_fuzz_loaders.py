@@ -112,7 +112,7 @@ def _toml_text(tables: dict) -> str:
 def test_toml_loaders_never_crash(tmp_path, tables, raw):
     from facemorph.retarget.mapping import load_map
     from facemorph.retarget.matching import load_examples
-    from facemorph.studio import load_settings
+    from facemorph.studio_settings import load_settings
 
     path = tmp_path / "f.toml"
     path.write_text(_toml_text(tables) if raw is None else raw)

@@ -13,7 +13,8 @@ import pytest
 from facemorph.blendshapes import BlendshapeModel
 from facemorph.canonical import load_canonical_face
 from facemorph.session import Session
-from facemorph.studio import StudioEngine, StudioSettings, load_settings, save_settings
+from facemorph.studio import StudioEngine
+from facemorph.studio_settings import StudioSettings, load_settings, save_settings
 from facemorph.synthetic import expression_fields
 
 #: Offset (cm) given to the subject's left half of the captured mesh: past the 1 cm end of the scale,

@@ -663,7 +663,7 @@ class StudioWindow:
     def _on_close(self) -> bool:
         if self.engine is not None:
             self.engine.stop()
-        from facemorph.studio import save_settings
+        from facemorph.studio_settings import save_settings
 
         try:
             save_settings(self.settings, self.settings_file)
@@ -689,7 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="facemorph studio: %(message)s", stream=sys.stderr)
-    from facemorph.studio import StudioEngine, load_settings
+    from facemorph.studio import StudioEngine
+    from facemorph.studio_settings import load_settings
 
     try:
         settings = load_settings(args.settings)
