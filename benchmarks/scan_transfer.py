@@ -149,13 +149,14 @@ def predicted_from_other_shapes(source: np.ndarray, extra: np.ndarray, names: li
     prior learned from the rig's other expressions; ``ridge`` relative to the Gram matrix's mean
     diagonal)."""
     x, y = source.reshape(len(source), -1), extra.reshape(len(extra), -1)
+    gram_all = x @ x.T  # each shape's Gram matrix is a block of it
     out = np.empty_like(y)
     for i, name in enumerate(names):
         twin = name[:-1] + {"L": "R", "R": "L"}[name[-1]] if name[-2:] in ("_L", "_R") else name
         keep = [j for j, other in enumerate(names) if other not in (name, twin)]
-        gram = x[keep] @ x[keep].T
+        gram = gram_all[np.ix_(keep, keep)]
         alpha = np.linalg.solve(gram + ridge * np.trace(gram) / len(keep) * np.eye(len(keep)), y[keep])
-        out[i] = x[i] @ x[keep].T @ alpha
+        out[i] = gram_all[i, keep] @ alpha
     return out.reshape(extra.shape)
 
 
@@ -215,12 +216,12 @@ def motion_rows(shared: Path) -> list[dict]:
         f"oracle: {ORACLE_NEIGHBOURS} nearest correspondences mixed by weights fitted to the truth, the "
         "468-vertex face topology": lambda: local_oracle(d["neutral"], d["deltas"], canon),
     }
-    for n in PAST_SAMPLES:
-        c = with_samples_past(d["neutral"], canon, past, n)
+    with_past = {n: with_samples_past(d["neutral"], canon, past, n) for n in PAST_SAMPLES}
+    for n, c in with_past.items():
         runs[f"information: biharmonic, the 468-vertex face topology and {n} true samples past its outline (reads "
              "the truth there)"] = lambda c=c: DeformationTransfer(
             d["neutral"], d["faces"], c, d["neutral"][c]).transfer(d["deltas"][:, c])
-    c = with_samples_past(d["neutral"], canon, past, PAST_SAMPLES[0])
+    c = with_past[PAST_SAMPLES[0]]
     runs[f"the same {PAST_SAMPLES[0]} samples' motion predicted from the other shapes (ridge regression on the "
          "source's, each shape and its twin left out; the best ridge, read from the truth)"] = \
         lambda: best_prediction(DeformationTransfer(d["neutral"], d["faces"], c, d["neutral"][c]), d["deltas"],

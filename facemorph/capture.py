@@ -452,7 +452,7 @@ class Capture:
             return
         self.neutral_frames = choice.used
         if self.readings.arkit_rest is None:  # MediaPipe's reading of the neutral frames: its scores' zero
-            self.readings.calibrate_scores(self._rows.get("arkit", choice.used if len(choice.used) else choice.rows))
+            self.readings.calibrate_scores(self._rows.get("arkit", choice.rows[choice.reference]))
         self._texture_ref = choice.texture_ref
         log.info("neutral set from %d frame(s)", max(len(choice.used), 1))
         given = self.neutral_stage.fixed is not None
@@ -464,8 +464,7 @@ class Capture:
         # (a resumed take keeps its eyes), and fit the buffered frames
         geom = self.geometry.solve_sequence(choice.landmarks)
         if self.readings.eyes is None:
-            sel = choice.of_neutral if choice.of_neutral.any() else np.ones(len(choice.rows), bool)
-            self.readings.calibrate_eyes(geom.iris[sel], geom.pose[sel])
+            self.readings.calibrate_eyes(geom.iris[choice.reference], geom.pose[choice.reference])
         self.filter.reset()
         self.iris_filter.reset()
         for row, t, tex_i, metric, iris, pose in zip(choice.rows, choice.times, choice.textures, geom.metric,

@@ -70,11 +70,17 @@ class NeutralChoice:
         return np.isin(self.rows, self.used)
 
     @property
+    def reference(self) -> NDArray[np.bool_]:
+        """(p,) the buffered frames that stand for the neutral: those averaged into it, or all of them
+        when the neutral was given (its rest readings, eyes and mouth texture are taken from these)."""
+        used = self.of_neutral
+        return used if used.any() else np.ones(len(self.rows), bool)
+
+    @property
     def texture_ref(self) -> float:
-        """The neutral's mouth texture: the median over its frames (over all buffered frames when the
-        neutral was given); NaN when none is known."""
-        sel = self.of_neutral
-        tex = self.textures[sel] if sel.any() else self.textures
+        """The neutral's mouth texture: the median over the :attr:`reference` frames; NaN when none is
+        known."""
+        tex = self.textures[self.reference]
         return float(np.nanmedian(tex)) if np.isfinite(tex).any() else float("nan")
 
 
